@@ -1,0 +1,98 @@
+"""Throughput on a 3-D periodic box of 32^3 particles (M4, h = 1.2 dx, ~58 neighbours).
+
+Times the production step (a compiled chunk of leapfrog steps with the host-side checks)
+in float64 and float32, for the default physics (grad-h, adaptive h: three Newton passes
+over the neighbours per step) and for fixed h (one density pass). The lattice carries small
+random velocities (5 % of the sound speed) so that the neighbour list is rebuilt now and
+then, as in a real flow. Reports medians over repeats. Usage::
+
+    python benchmarks/bench_box3d.py [--n 32] [--steps 10] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from _common import machine, median, table, write_json
+
+import jaxsph
+from jaxsph.integrate import bootstrap, make_chunk
+from jaxsph.neighbors import make_space, pair_geometry
+
+
+def neighbours_in_support(particles, search, nbrs, physics) -> float:
+    disp, _ = make_space(physics)
+    pairs = jax.jit(pair_geometry, static_argnums=2)(particles.position, nbrs.idx, disp)
+    h = particles.smoothing_length
+    inside = pairs.mask & (pairs.r < physics.kernel_obj.support * h[:, None])
+    return float(jnp.mean(jnp.sum(inside, axis=1)))
+
+
+def measure(n: int, steps: int, repeats: int, precision: str, label: str, **physics_kw):
+    scene = jaxsph.make_scene("uniform", dim=3, n=n, velocity_noise=0.05, **physics_kw)
+    physics = scene.physics.replace(precision=precision)
+    params = scene.params.astype(physics.dtype)
+    p, search, nbrs = jaxsph.prepare(scene.particles, params, physics)
+    state = jax.jit(bootstrap, static_argnames="physics")(p, nbrs, params, physics=physics)
+    chunk = jax.jit(make_chunk(physics, search, steps))
+    t_end = jnp.asarray(1e9, physics.dtype)
+    dt_min = jnp.asarray(0.0, physics.dtype)
+    t0 = time.perf_counter()
+    compiled = chunk.lower(state, nbrs, params, t_end, dt_min).compile()
+    compile_s = time.perf_counter() - t0
+    times = []
+    s, nb = state, nbrs
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        s, nb, status, _, _ = compiled(s, nb, params, t_end, dt_min)
+        jax.block_until_ready(s)
+        times.append(time.perf_counter() - t0)
+        if int(status) != 0:
+            raise RuntimeError(f"benchmark run raised status {int(status)}")
+    per_step = median(times) / steps
+    count = p.n
+    k = neighbours_in_support(p, search, nbrs, physics)
+    return {"case": label, "precision": precision, "particles": count,
+            "neighbours": k, "slots": int(nbrs.idx.shape[1]), "s_per_step": per_step,
+            "steps_per_s": 1.0 / per_step, "particle_steps_per_s": count / per_step,
+            "pairs_per_s": count * k / per_step, "compile_s": compile_s,
+            "runs_s": times}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    rows = []
+    for label, kw in (("gradh, adaptive h", {}),
+                      ("fixed h", {"formulation": "averaged", "adaptive_h": False})):
+        for precision in ("f64", "f32"):
+            rows.append(measure(args.n, args.steps, args.repeats, precision, label, **kw))
+            print(f"done: {label} {precision}", flush=True)
+    peers = [
+        {"case": "JAX-SPH (issue figure)", "precision": "f64", "particles": 32768,
+         "neighbours": 57, "slots": 0, "s_per_step": 1.02, "steps_per_s": 1 / 1.02,
+         "particle_steps_per_s": 3.2e4, "pairs_per_s": 3.2e4 * 57, "compile_s": np.nan},
+        {"case": "PySPH 2 threads (issue figure)", "precision": "f64", "particles": 32768,
+         "neighbours": 57, "slots": 0, "s_per_step": 0.49, "steps_per_s": 1 / 0.49,
+         "particle_steps_per_s": 6.7e4, "pairs_per_s": 6.7e4 * 57, "compile_s": np.nan},
+    ]
+    cols = [("case", "case", ""), ("precision", "prec", ""), ("particles", "N", "d"),
+            ("neighbours", "nbrs in 2h", ".1f"), ("slots", "list slots", "d"),
+            ("s_per_step", "s/step", ".3f"), ("steps_per_s", "steps/s", ".2f"),
+            ("particle_steps_per_s", "particle-steps/s", ".3e"),
+            ("pairs_per_s", "pairs/s", ".3e"), ("compile_s", "compile s", ".1f")]
+    print(table(rows + peers, cols))
+    path = write_json("box3d", {"machine": machine(), "n_side": args.n, "steps": args.steps,
+                                "repeats": args.repeats, "rows": rows, "peers": peers})
+    print(f"\nwrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""jaxsph: differentiable Smoothed Particle Hydrodynamics for compressible gas, in JAX.
+
+Importing jaxsph turns on float64 (``jax_enable_x64``), the reference precision; float32
+stays available by passing float32 arrays (``precision="f32"`` in :func:`run`).
+"""
+
+import time as _time
+
+_IMPORT_T0 = _time.perf_counter()
+
+import jax as _jax  # noqa: E402
+
+_jax.config.update("jax_enable_x64", True)
+
+from .api import Result, run  # noqa: E402
+from .integrate import (  # noqa: E402
+    RunResult,
+    SimState,
+    SimulationError,
+    bootstrap,
+    make_step,
+    prepare,
+    simulate,
+)
+from .integrate import run as run_particles  # noqa: E402
+from .kernels import KERNELS, Kernel, get_kernel  # noqa: E402
+from .neighbors import NeighborSearch, NeighborSettings, make_neighbor_search  # noqa: E402
+from .physics import calcforce  # noqa: E402
+from .scenes import SCENES, Scene, make_scene, scene_parameters  # noqa: E402
+from .state import Params, Particles, Physics  # noqa: E402
+
+IMPORT_SECONDS = _time.perf_counter() - _IMPORT_T0
+"""Wall time of ``import jaxsph`` (jax, jax-md and the package), for the run summary."""
+
+__all__ = [
+    "KERNELS",
+    "SCENES",
+    "Kernel",
+    "NeighborSearch",
+    "NeighborSettings",
+    "Params",
+    "Particles",
+    "Physics",
+    "Result",
+    "RunResult",
+    "Scene",
+    "SimState",
+    "SimulationError",
+    "bootstrap",
+    "calcforce",
+    "get_kernel",
+    "make_neighbor_search",
+    "make_scene",
+    "make_step",
+    "prepare",
+    "run",
+    "run_particles",
+    "scene_parameters",
+    "simulate",
+]

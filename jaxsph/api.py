@@ -1,0 +1,217 @@
+"""The Python API that mirrors the command line: ``jaxsph.run("sod", n=720)``."""
+
+from __future__ import annotations
+
+import json
+import time as _time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import integrate
+from .integrate import RunStats, SimState, SimulationError
+from .io.hdf5 import write_snapshot
+from .metrics import conservation, l1_errors, physical_positions
+from .neighbors import NeighborSettings
+from .scenes import Scene, make_scene
+
+RUN_OPTIONS = ("fixed_dt", "chunk_steps", "max_steps", "dt_min", "capacity_multiplier",
+               "cutoff_margin", "skin", "neighbor_method")
+
+
+@dataclass
+class Result:
+    """What :func:`run` returns.
+
+    Attributes:
+        scene: the scene that ran.
+        final: the final :class:`~jaxsph.integrate.SimState` (box-frame positions).
+        frames: saved frames (dicts of numpy arrays; ``position`` in physical coordinates).
+        summary: the numbers written to ``summary.json``.
+        stats: counters and timings.
+    """
+
+    scene: Scene
+    final: SimState
+    frames: list[dict]
+    summary: dict
+    stats: RunStats
+
+
+def _split_options(overrides: dict[str, Any]) -> tuple[dict, dict]:
+    run_kw = {k: overrides.pop(k) for k in list(overrides) if k in RUN_OPTIONS}
+    return run_kw, overrides
+
+
+def _num(name, value, kind=float, default=None):
+    if value is None:
+        return default
+    if isinstance(value, str):
+        if value.lower() in ("none", "off"):
+            return None
+        try:
+            value = kind(float(value)) if kind is int else kind(value)
+        except ValueError:
+            raise ValueError(f"{name} must be a number, got {value!r}") from None
+    return kind(value)
+
+
+def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
+              wall: dict | None = None) -> dict:
+    """The summary dictionary (JSON-ready) of a finished run."""
+    last = frames[-1]
+    gamma = float(scene.params.gamma)
+    l1 = None
+    note = None
+    if scene.reference is not None:
+        if scene.valid_until is not None and last["time"] > scene.valid_until + 1e-12:
+            note = (f"no L1 errors: the region is reached by waves from the periodic images "
+                    f"after t = {scene.valid_until:.4g}")
+        else:
+            l1 = l1_errors(last, scene.reference, scene.origin, scene.region, gamma)
+    out = {
+        "scene": scene.name,
+        "parameters": scene.values,
+        "physics": asdict(scene.physics),
+        "alpha": float(scene.params.alpha),
+        "beta": float(scene.params.beta),
+        "gamma": gamma,
+        "precision": precision,
+        "n_particles": int(np.asarray(last["mass"]).shape[0]),
+        "time": last["time"],
+        "steps": stats.steps,
+        "l1": l1,
+        "l1_region": list(scene.region) if scene.region is not None else None,
+        "conservation": conservation(frames, gamma),
+        "timings": {"setup_s": stats.setup_s, "compile_s": stats.compile_s,
+                    "run_s": stats.run_s} | (wall or {}),
+        "neighbors": {"capacity": stats.neighbor_capacity, "r_cutoff": stats.r_cutoff,
+                      "reallocations": stats.reallocations,
+                      "cutoff_rebuilds": stats.cutoff_rebuilds,
+                      "retried_chunks": stats.retried_chunks},
+    }
+    if note:
+        out["note"] = note
+    return out
+
+
+def _to_physical(frame: dict, origin) -> dict:
+    out = dict(frame)
+    out["position"] = physical_positions(frame, origin)
+    return out
+
+
+def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None = None,
+        precision: str = "f64", out: str | Path | None = None, progress: bool = False,
+        save_frames: bool = True, neighbor: NeighborSettings | None = None,
+        **overrides: Any) -> Result:
+    """Run a scene, like ``jaxsph run SCENE`` on the command line.
+
+    Args:
+        scene: a registered scene name (see ``jaxsph scenes``) or a :class:`Scene`.
+        n: resolution (the scene's ``n``).
+        t_end: end time (default: the scene's).
+        precision: "f64" (default) or "f32".
+        out: directory for ``summary.json``, ``final.h5`` and ``profiles.png`` (None: no files).
+        progress: show a progress bar.
+        save_frames: keep a frame after every chunk.
+        neighbor: neighbour-list sizing (or the options below).
+        **overrides: scene parameters, physics options (kernel, formulation, eta_h, ...),
+            ``alpha``/``beta``, and run options ``fixed_dt``, ``chunk_steps``, ``max_steps``,
+            ``dt_min``, ``capacity_multiplier``, ``cutoff_margin``, ``skin``,
+            ``neighbor_method``.
+
+    Raises:
+        ValueError: bad input, before anything compiles.
+        SimulationError: the run could not go on; ``last_good.h5`` is written to ``out``.
+    """
+    t_start = _time.perf_counter()
+    if precision not in ("f64", "f32"):
+        raise ValueError(f"precision must be 'f64' or 'f32', got {precision!r}")
+    run_kw, overrides = _split_options(dict(overrides))
+    if isinstance(scene, str):
+        if n is not None:
+            overrides["n"] = n
+        if t_end is not None:
+            overrides["t_end"] = t_end
+        scene = make_scene(scene, **overrides)
+    elif overrides or n is not None:
+        raise ValueError("parameters can only be overridden when the scene is given by name")
+    elif t_end is not None:
+        scene = replace(scene, t_end=float(t_end))
+    t_final = float(scene.t_end)
+    physics = replace(scene.physics, precision=precision)
+    scene = replace(scene, physics=physics)
+    if neighbor is None:
+        base = NeighborSettings()
+        neighbor = NeighborSettings(
+            capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
+                                     float, base.capacity_multiplier),
+            cutoff_margin=_num("cutoff_margin", run_kw.get("cutoff_margin"), float,
+                               base.cutoff_margin),
+            skin=_num("skin", run_kw.get("skin"), float, base.skin),
+            method=run_kw.get("neighbor_method", base.method))
+    fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
+    chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)
+    max_steps = _num("max_steps", run_kw.get("max_steps"), int, 10_000_000)
+    dt_min = _num("dt_min", run_kw.get("dt_min"), float)
+    out_dir = Path(out) if out is not None else None
+    gamma = float(scene.params.gamma)
+
+    bar = None
+    callback = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=t_final, unit="t", desc=scene.name,
+                   bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} [{elapsed}<{remaining}]")
+
+        def callback(state):
+            bar.n = min(float(state.time), t_final)
+            bar.set_postfix(step=int(state.step), refresh=False)
+            bar.refresh()
+
+    try:
+        result = integrate.run(scene.particles, scene.params, physics, t_final,
+                               fixed_dt=fixed_dt, chunk_steps=chunk_steps, max_steps=max_steps,
+                               dt_min=dt_min, neighbor=neighbor, save_frames=True,
+                               progress=callback)
+    except SimulationError as err:
+        if out_dir is not None:
+            frame = integrate.frame_of(err.last_good)
+            write_snapshot(out_dir / "last_good.h5", frame, box=physics.box,
+                           origin=scene.origin, gamma=gamma)
+            err.args = (err.args[0] + f"; last good state written to {out_dir / 'last_good.h5'}",)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = {"total_s": _time.perf_counter() - t_start}
+    summary = summarize(scene, result.frames, result.stats, precision, wall)
+    frames = [_to_physical(f, scene.origin) for f in result.frames] if save_frames else [
+        _to_physical(result.frames[-1], scene.origin)]
+    res = Result(scene=scene, final=result.final, frames=frames, summary=summary,
+                 stats=result.stats)
+    if out_dir is not None:
+        write_outputs(res, out_dir)
+    return res
+
+
+def write_outputs(res: Result, out_dir: str | Path) -> None:
+    """``summary.json``, ``final.h5`` and ``profiles.png`` in ``out_dir``."""
+    from .plot import plot_profiles
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scene = res.scene
+    last_box = integrate.frame_of(res.final)
+    write_snapshot(out_dir / "final.h5", last_box, box=scene.physics.box, origin=scene.origin,
+                   gamma=float(scene.params.gamma))
+    plot_profiles(out_dir / "profiles.png", last_box, scene.origin,
+                  reference=scene.reference if res.summary.get("l1") else None,
+                  region=scene.region, plot_range=scene.plot_range,
+                  title=f"{scene.name}: t = {res.summary['time']:.4g}, "
+                  f"{res.summary['n_particles']} particles in the box")
+    (out_dir / "summary.json").write_text(json.dumps(res.summary, indent=2, default=float))

@@ -1,0 +1,133 @@
+"""Command line: ``jaxsph run SCENE ...`` and ``jaxsph scenes``.
+
+Bad input is a one-line error and exit code 2; a run that fails (non-finite values, a
+collapsing time step) is a one-line error and exit code 3, with the last good state in
+``DIR/last_good.h5``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+DEFAULT_OUT = "jaxsph-out"
+
+
+def _parse_set(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        key = key.strip().replace("-", "_")
+        if not key:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        out[key] = value.strip()
+    return out
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3e}"
+
+
+def print_summary(s: dict) -> None:
+    n = s["parameters"].get("n")
+    size = f"n = {n}, " if n is not None else ""
+    print(f"\n{s['scene']}: {size}{s['n_particles']} particles in the box, "
+          f"t = {s['time']:.6g}, {s['steps']} steps, {s['precision']}")
+    if s.get("l1"):
+        l1 = s["l1"]
+        lo, hi = s["l1_region"]
+        print(f"L1 errors vs exact over x in [{lo}, {hi}] ({l1['particles']} particles):")
+        print("  " + "  ".join(f"{k} {_fmt(l1[k])}" for k in ("rho", "v", "P", "e")))
+    elif s.get("note"):
+        print(s["note"])
+    c = s["conservation"]
+    print("conservation (relative change):")
+    print(f"  mass {_fmt(c['mass']['relative_change'])}  "
+          f"momentum {_fmt(c['momentum']['relative_change'])}  "
+          f"energy {_fmt(c['energy']['relative_change'])} "
+          f"(max over run {_fmt(c['energy']['max_relative_change'])})")
+    t = s["timings"]
+    print(f"wall time: import {t.get('import_s', 0):.2f} s, setup {t['setup_s']:.2f} s "
+          f"(allocation, h solve, bootstrap), compile {t['compile_s']:.2f} s, "
+          f"run {t['run_s']:.2f} s; total {t.get('total_s', 0) + t.get('import_s', 0):.2f} s")
+
+
+def cmd_scenes() -> int:
+    from .scenes import SCENES, scene_parameters
+    from .scenes.base import PARAM_OPTIONS, PHYSICS_OPTIONS
+
+    for name, spec in sorted(SCENES.items()):
+        print(f"{name}: {spec.description}")
+        for key, default in spec.defaults.items():
+            print(f"    {key:<16} = {default!r:<10}  {spec.docs.get(key, '')}")
+    any_scene = next(iter(SCENES))
+    params = scene_parameters(any_scene)
+    print("options for every scene (--set key=value):")
+    for key in PARAM_OPTIONS + PHYSICS_OPTIONS:
+        print(f"    {key:<16} = {params[key]!r}")
+    from .api import RUN_OPTIONS
+
+    print("run options (--set key=value): " + ", ".join(RUN_OPTIONS))
+    return 0
+
+
+def cmd_run(args, import_s: float) -> int:
+    from pathlib import Path
+
+    from . import api
+
+    overrides = _parse_set(args.set or [])
+    if args.n is not None:
+        overrides["n"] = args.n
+    if args.t_end is not None:
+        overrides["t_end"] = args.t_end
+    out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}")
+    res = api.run(args.scene, precision=args.precision, out=None, progress=not args.quiet,
+                  **overrides)
+    res.summary["timings"]["import_s"] = import_s
+    api.write_outputs(res, out)
+    print_summary(res.summary)
+    print(f"wrote {out}/summary.json, {out}/final.h5, {out}/profiles.png")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH in JAX.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a scene")
+    r.add_argument("scene", help="scene name (see 'jaxsph scenes')")
+    r.add_argument("--n", type=int, default=None, help="resolution (the scene's n)")
+    r.add_argument("--t-end", type=float, default=None, help="end time")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scene parameter or option (repeatable)")
+    r.add_argument("--precision", choices=("f32", "f64"), default="f64")
+    r.add_argument("--out", default=None, help=f"output directory (default {DEFAULT_OUT}/SCENE)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    sub.add_parser("scenes", help="list the scenes and their parameters")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    t0 = time.perf_counter()
+    args = build_parser().parse_args(argv)
+    import jaxsph
+    from jaxsph.integrate import SimulationError
+
+    import_s = jaxsph.IMPORT_SECONDS + (time.perf_counter() - t0)
+    try:
+        if args.command == "scenes":
+            return cmd_scenes()
+        return cmd_run(args, import_s)
+    except SimulationError as err:
+        print(f"jaxsph: run failed: {err}", file=sys.stderr)
+        return 3
+    except ValueError as err:
+        print(f"jaxsph: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

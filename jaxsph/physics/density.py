@@ -1,0 +1,98 @@
+"""Summation density and the smoothing-length solve (SPEC.md sections 2 and 3).
+
+- Own-h density: ``rho_a = sum_b m_b W(r_ab, h_a)`` (b = a included), the density that
+  defines h in the adaptive solve ``h_a = eta_h (m_a / rho_a)^(1/d)`` and the density of
+  the grad-h formulation, with ``Omega_a = 1 - (dh_a/drho_a) sum_b m_b dW(r_ab, h_a)/dh_a``
+  and ``dh/drho = -h / (d rho)``.
+- Averaged density (the seed formulation, SPEC.md section 2):
+  ``rho_a = sum_b m_b W_ab`` with ``W_ab = (W(r_ab, h_a) + W(r_ab, h_b)) / 2``. With
+  adaptive h, h still comes from the own-h relation above (which has a per-particle
+  Newton solve); the averaged sum is then evaluated with those h.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..kernels import Kernel
+from ..neighbors import Pairs
+from ..state import Physics
+
+
+class DensityResult(eqx.Module):
+    """Output of the density pass.
+
+    Attributes:
+        density: ``[n]`` rho used by the equation of state and the forces.
+        smoothing_length: ``[n]`` h (solved, for adaptive h).
+        omega: ``[n]`` the grad-h factor Omega (ones unless formulation == "gradh").
+        h_residual: scalar, max relative residual of ``h = eta (m/rho)^(1/d)`` (0 for fixed h).
+    """
+
+    density: Array
+    smoothing_length: Array
+    omega: Array
+    h_residual: Array
+
+
+def _own_sums(pairs: Pairs, mass: Array, h: Array, kernel: Kernel, dim: int):
+    """(sum_b m_b W(r_ab,h_a), sum_b m_b dW/dh(r_ab,h_a)) with the self term, ``[n]`` each."""
+    mb = jnp.where(pairs.mask, mass[pairs.idx], 0.0)
+    ha = h[:, None]
+    zero = jnp.zeros_like(h)
+    rho = mass * kernel.w(zero, h, dim) + jnp.sum(mb * kernel.w(pairs.r, ha, dim), axis=1)
+    drho_dh = mass * kernel.dw_dh(zero, h, dim) + jnp.sum(
+        mb * kernel.dw_dh(pairs.r, ha, dim), axis=1)
+    return rho, drho_dh
+
+
+def solve_smoothing_length(pairs: Pairs, mass: Array, h0: Array, physics: Physics,
+                           iterations: int | None = None) -> tuple[Array, Array, Array, Array]:
+    """Newton solve of ``rho_sum(h_a) = m_a (eta_h / h_a)^d`` per particle.
+
+    Starts from ``h0 [n]`` (the last h) and takes a fixed number of Newton steps, so the
+    solve is differentiable by unrolling. Each step is limited to a factor of 2.
+
+    Returns:
+        ``(h, rho, drho_dh, residual)``: ``[n]`` each and the scalar max relative residual.
+    """
+    kernel, dim, eta = physics.kernel_obj, physics.dim, physics.eta_h
+    iterations = physics.h_iterations if iterations is None else iterations
+
+    def target(h):
+        return mass * (eta / h) ** dim
+
+    def newton(h, _):
+        rho, drho_dh = _own_sums(pairs, mass, h, kernel, dim)
+        g = rho - target(h)
+        dg = drho_dh + dim * target(h) / h
+        step = jnp.where(dg > 0, g / jnp.where(dg > 0, dg, 1.0), 0.0)
+        h_new = jnp.clip(h - step, 0.5 * h, 2.0 * h)
+        return h_new, None
+
+    h, _ = jax.lax.scan(newton, h0, None, length=iterations)
+    rho, drho_dh = _own_sums(pairs, mass, h, kernel, dim)
+    residual = jnp.max(jnp.abs(rho - target(h)) / rho)
+    return h, rho, drho_dh, residual
+
+
+def compute_density(pairs: Pairs, mass: Array, h: Array, physics: Physics) -> DensityResult:
+    """The density pass for ``physics`` (fixed or adaptive h, averaged or grad-h)."""
+    kernel, dim = physics.kernel_obj, physics.dim
+    if physics.adaptive_h:
+        h, rho_own, drho_dh, residual = solve_smoothing_length(pairs, mass, h, physics)
+    else:
+        residual = jnp.zeros((), h.dtype)
+    if physics.formulation == "gradh":
+        # Omega = 1 - (dh/drho) sum m dW/dh, dh/drho = -h/(d rho).
+        omega = 1.0 + h / (dim * rho_own) * drho_dh
+        return DensityResult(rho_own, h, omega, residual)
+    mb = jnp.where(pairs.mask, mass[pairs.idx], 0.0)
+    hb = h[pairs.idx]
+    w_ab = 0.5 * (kernel.w(pairs.r, h[:, None], dim) + kernel.w(pairs.r, hb, dim))
+    zero = jnp.zeros_like(h)
+    rho = mass * kernel.w(zero, h, dim) + jnp.sum(mb * w_ab, axis=1)
+    return DensityResult(rho, h, jnp.ones_like(h), residual)

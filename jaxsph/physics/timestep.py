@@ -1,0 +1,29 @@
+"""Time-step criteria (SPEC.md section 7)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+from ..state import Params, Physics
+
+
+def courant_dt(h: Array, c: Array, mu_max: Array, accel: Array, params: Params,
+               physics: Physics) -> tuple[Array, Array]:
+    """``(dt, limiter)``: scalar dt = min(Courant, force criterion) and the particle that sets it.
+
+    Courant: ``C_cfl min_a h_a / (c_a + 1.2 (alpha c_a + beta max_b |mu_ab|))``;
+    force:   ``C_f min_a sqrt(h_a / |a_a|)``. Without viscosity the alpha/beta terms vanish.
+    """
+    if physics.viscosity is None:
+        signal = c
+    else:
+        signal = c + 1.2 * (params.alpha * c + params.beta * mu_max)
+    inf = jnp.asarray(jnp.inf, h.dtype)
+    dt_c = jnp.where(signal > 0, h / jnp.where(signal > 0, signal, 1.0), inf)
+    amag2 = jnp.sum(accel * accel, axis=-1)
+    ok = amag2 > 0
+    # sqrt(h/|a|), written with the guard so that its gradient is finite at a = 0.
+    dt_f = jnp.where(ok, jnp.sqrt(h / jnp.sqrt(jnp.where(ok, amag2, 1.0))), inf)
+    dt_a = jnp.minimum(physics.cfl * dt_c, physics.force_cfl * dt_f)
+    return jnp.min(dt_a), jnp.argmin(dt_a)

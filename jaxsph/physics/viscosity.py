@@ -1,0 +1,21 @@
+"""Monaghan artificial viscosity (SPEC.md section 6)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+from ..state import Params
+
+
+def monaghan_pi(vr: Array, r: Array, c_bar: Array, rho_bar: Array, h_bar: Array,
+                params: Params) -> tuple[Array, Array]:
+    """``(Pi_ab, mu_ab)`` on neighbour slots ``[n, K]``.
+
+    ``mu_ab = hbar (v_ab . r_ab) / (r^2 + 0.01 hbar^2)`` and
+    ``Pi_ab = (-alpha cbar mu + beta mu^2) / rhobar`` for approaching pairs
+    (``v_ab . r_ab < 0``), else 0. ``vr`` is ``v_ab . r_ab``.
+    """
+    mu = h_bar * vr / (r * r + 0.01 * h_bar * h_bar)
+    pi = (-params.alpha * c_bar * mu + params.beta * mu * mu) / rho_bar
+    return jnp.where(vr < 0, pi, 0.0), mu

@@ -1,0 +1,204 @@
+"""Scene container and registry.
+
+A scene holds its initial conditions, the static physics it needs (so only that is
+compiled), its differentiable parameters, its default end time and its reference
+solution where one is known.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..state import Params, Particles, Physics
+
+# Options every scene accepts through ``--set`` / keyword arguments.
+PHYSICS_OPTIONS = ("kernel", "formulation", "adaptive_h", "eta_h", "h_iterations", "h_tol",
+                   "viscosity", "eos", "cfl", "force_cfl")
+PARAM_OPTIONS = ("alpha", "beta")
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One ready-to-run problem.
+
+    Attributes:
+        name: registry name.
+        particles: initial state in the box frame ``[0, L)``.
+        physics: static choices.
+        params: differentiable alpha, beta, gamma.
+        t_end: default end time.
+        origin: physical coordinate of the box corner (output adds it to positions).
+        reference: ``f(x_physical [n, dim], t) -> {"rho", "v", "p", "e"}`` (v along x) or None.
+        region: ``(lo, hi)`` along x (physical) where the reference is compared, or None.
+        valid_until: the reference holds in ``region`` up to this time (None: always).
+        plot_range: ``(lo, hi)`` along x (physical) that the profile plot shows, or None.
+        values: the resolved scene parameters.
+    """
+
+    name: str
+    particles: Particles
+    physics: Physics
+    params: Params
+    t_end: float
+    origin: tuple[float, ...]
+    reference: Callable[[np.ndarray, float], dict] | None = None
+    region: tuple[float, float] | None = None
+    valid_until: float | None = None
+    plot_range: tuple[float, float] | None = None
+    values: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Registry entry: a builder and its documented parameters with defaults.
+
+    ``builder(**scene_parameters, physics_options={...})`` builds the scene with the
+    physics overrides applied (the initial h and the masses depend on them).
+    """
+
+    name: str
+    description: str
+    builder: Callable[..., Scene]
+    defaults: dict[str, Any]
+    docs: dict[str, str]
+
+
+SCENES: dict[str, SceneSpec] = {}
+
+
+def register(spec: SceneSpec) -> SceneSpec:
+    SCENES[spec.name] = spec
+    return spec
+
+
+def _coerce(name: str, value: Any, default: Any) -> Any:
+    """Convert ``value`` (often a string from the command line) to the type of ``default``."""
+    if isinstance(value, str) and not isinstance(default, str):
+        text = value.strip()
+        low = text.lower()
+        if isinstance(default, bool):
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+        if default is None and low in ("none", "null", "off"):
+            return None
+        try:
+            if isinstance(default, int):
+                as_float = float(text)
+                if as_float != int(as_float):
+                    raise ValueError
+                return int(as_float)
+            return float(text)
+        except ValueError:
+            if default is None:
+                return text
+            kind = "an integer" if isinstance(default, int) else "a number"
+            raise ValueError(f"{name} must be {kind}, got {value!r}") from None
+    if isinstance(default, bool):
+        if not isinstance(value, bool | np.bool_):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+        return bool(value)
+    if isinstance(default, int) and not isinstance(value, bool):
+        if isinstance(value, float) and value == int(value):
+            return int(value)
+        if not isinstance(value, int | np.integer):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+        return int(value)
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    return value
+
+
+def _physics_defaults() -> dict[str, Any]:
+    fields = {f.name: f.default for f in dataclasses.fields(Physics)
+              if f.name in PHYSICS_OPTIONS}
+    return fields
+
+
+def scene_parameters(name: str) -> dict[str, Any]:
+    """All parameters that scene ``name`` accepts, with defaults (scene, physics, params)."""
+    spec = get_spec(name)
+    out = dict(spec.defaults)
+    out.update({"alpha": 1.0, "beta": 2.0})
+    for k, v in _physics_defaults().items():
+        out.setdefault(k, v)
+    return out
+
+
+def get_spec(name: str) -> SceneSpec:
+    if name not in SCENES:
+        raise ValueError(f"unknown scene {name!r}; available: {', '.join(sorted(SCENES))}")
+    return SCENES[name]
+
+
+def make_scene(name: str, **overrides: Any) -> Scene:
+    """Build scene ``name`` with parameters overridden by keyword.
+
+    Keys may be the scene's own parameters, any of ``PHYSICS_OPTIONS`` or ``alpha``/``beta``;
+    anything else is a ValueError that lists the valid keys.
+    """
+    spec = get_spec(name)
+    valid = scene_parameters(name)
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {', '.join(unknown)} for scene {name!r}; "
+                         f"valid: {', '.join(sorted(valid))}")
+    scene_kw = {}
+    physics_kw = {}
+    params_kw = {}
+    for key, default in valid.items():
+        if key in overrides:
+            value = _coerce(key, overrides[key], default)
+        else:
+            value = default
+        if key in PHYSICS_OPTIONS:
+            if key in overrides:
+                physics_kw[key] = value
+        elif key in PARAM_OPTIONS:
+            params_kw[key] = value
+        else:
+            scene_kw[key] = value
+    scene = spec.builder(**scene_kw, physics_options=physics_kw)
+    physics = scene.physics
+    params = Params.create(alpha=params_kw.get("alpha", float(scene.params.alpha)),
+                           beta=params_kw.get("beta", float(scene.params.beta)),
+                           gamma=float(scene.params.gamma))
+    values = dict(scene.values)
+    values.update(physics_kw)
+    values.update(params_kw)
+    return dataclasses.replace(scene, physics=physics, params=params, values=values)
+
+
+def lattice_density_factor(physics: Physics) -> float:
+    """SPH density of an infinite regular lattice over its nominal value ``m / dx^dim``.
+
+    With ``h = eta_h dx`` (solved self-consistently for adaptive h), the kernel sum over a
+    lattice is not exactly ``1 / dx^dim`` (for M4 in 1-D at eta_h = 1.2 it is +0.18 %);
+    scenes divide their masses by this factor so that the SPH density of the undisturbed
+    lattice equals the requested density exactly. Computed by direct summation.
+    """
+    import jax.numpy as jnp
+
+    kernel, dim = physics.kernel_obj, physics.dim
+    reach = int(np.ceil(kernel.support * physics.eta_h * 1.5)) + 1
+    axis = np.arange(-reach, reach + 1, dtype=np.float64)
+    grid = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+    r = np.sqrt(np.sum(grid**2, axis=1))
+    h = physics.eta_h
+    rho = 1.0
+    for _ in range(200 if physics.adaptive_h else 1):
+        rho = float(np.sum(np.asarray(kernel.w(jnp.asarray(r), h, dim))))
+        h_new = physics.eta_h * rho ** (-1.0 / dim)
+        if not physics.adaptive_h or abs(h_new - h) < 1e-15 * h:
+            break
+        h = h_new
+    return rho

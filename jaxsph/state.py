@@ -1,0 +1,226 @@
+"""State, differentiable parameters and static physics choices.
+
+Three kinds of data flow through the engine (DESIGN.md):
+
+- :class:`Particles`: the per-particle state, a pytree of arrays.
+- :class:`Params`: the differentiable numbers (alpha, beta, gamma), a pytree of
+  scalars. They are traced arguments, never constants baked into compiled code, so
+  ``jax.grad`` with respect to them is a supported use.
+- :class:`Physics`: the static, hashable choices (dimension, box, kernel,
+  formulation, which terms exist). Changing one recompiles; terms that are switched
+  off (``viscosity=None``) are not built at all.
+
+Positions live in the box frame ``[0, L)`` in every periodic direction; a scene's
+``origin`` maps them to physical coordinates for output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+FORMULATIONS = ("gradh", "averaged")
+VISCOSITIES = ("monaghan", None)
+EOS_CHOICES = ("ideal", "isothermal")
+
+
+class Particles(eqx.Module):
+    """Per-particle state.
+
+    Attributes:
+        position: ``[n, dim]`` in the box frame ``[0, L)``.
+        velocity: ``[n, dim]``.
+        internal_energy: ``[n]`` specific internal energy e.
+        mass: ``[n]``.
+        smoothing_length: ``[n]`` h (the current iterate for adaptive h).
+    """
+
+    position: Array
+    velocity: Array
+    internal_energy: Array
+    mass: Array
+    smoothing_length: Array
+
+    @property
+    def n(self) -> int:
+        return self.position.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.position.shape[1]
+
+    def astype(self, dtype) -> Particles:
+        return Particles(*(jnp.asarray(x, dtype) for x in (
+            self.position, self.velocity, self.internal_energy, self.mass,
+            self.smoothing_length)))
+
+
+class Params(eqx.Module):
+    """Differentiable scalars: Monaghan viscosity ``alpha``, ``beta`` and adiabatic ``gamma``."""
+
+    alpha: Array
+    beta: Array
+    gamma: Array
+
+    @staticmethod
+    def create(alpha: float = 1.0, beta: float = 2.0, gamma: float = 5.0 / 3.0,
+               dtype=jnp.float64) -> Params:
+        return Params(jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype),
+                      jnp.asarray(gamma, dtype))
+
+    def astype(self, dtype) -> Params:
+        return Params(*(jnp.asarray(x, dtype) for x in (self.alpha, self.beta, self.gamma)))
+
+
+@dataclass(frozen=True)
+class Physics:
+    """Static choices; hashable, so it can be a static argument of ``jax.jit``.
+
+    Attributes:
+        dim: spatial dimension, 1, 2 or 3.
+        box: side lengths of the periodic box, one per dimension.
+        kernel: "m4" (default), "m6" or "wendland_c2".
+        formulation: "gradh" (Springel & Hernquist 2002 correction terms, the default
+            for adaptive h, SPEC.md section 3) or "averaged" (the symmetrised kernel of
+            SPEC.md sections 2-5, the user's seed formulation).
+        adaptive_h: solve h_a = eta_h (m_a / rho_a)^(1/dim) with rho_a; otherwise h is fixed.
+        eta_h: h in units of the local particle spacing for adaptive h.
+        h_iterations: Newton iterations of the h-rho solve per force evaluation
+            (warm-started from the last h, so a few suffice).
+        h_tol: the relative residual |rho_sum - rho(h)| / rho the solve must reach; a
+            run stops with an error if any particle misses it.
+        viscosity: "monaghan" or None (not built).
+        eos: "ideal" (P = (gamma-1) rho e) or "isothermal" (P = c0^2 rho, c0^2 = (gamma-1) e).
+        cfl: Courant factor C_cfl (SPEC.md section 7).
+        force_cfl: the force-criterion factor C_f.
+        precision: "f64" (reference) or "f32" (speed option); arrays are cast to it.
+    """
+
+    dim: int
+    box: tuple[float, ...]
+    kernel: str = "m4"
+    formulation: str = "gradh"
+    adaptive_h: bool = True
+    eta_h: float = 1.2
+    h_iterations: int = 3
+    h_tol: float = 1e-8
+    viscosity: str | None = "monaghan"
+    eos: str = "ideal"
+    cfl: float = 0.3
+    force_cfl: float = 0.25
+    precision: str = "f64"
+
+    def __post_init__(self):
+        from .kernels import get_kernel
+
+        if self.dim not in (1, 2, 3):
+            raise ValueError(f"dim must be 1, 2 or 3, got {self.dim}")
+        box = tuple(float(b) for b in self.box)
+        object.__setattr__(self, "box", box)
+        if len(box) != self.dim:
+            raise ValueError(f"box has {len(box)} sides but dim = {self.dim}")
+        if not all(np.isfinite(b) and b > 0 for b in box):
+            raise ValueError(f"box sides must be finite and > 0, got {box}")
+        get_kernel(self.kernel)
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
+        if self.formulation == "gradh" and not self.adaptive_h:
+            raise ValueError("formulation 'gradh' needs adaptive_h=True; "
+                             "use formulation='averaged' for fixed h")
+        if self.viscosity not in VISCOSITIES:
+            raise ValueError(f"viscosity must be one of {VISCOSITIES}, got {self.viscosity!r}")
+        if self.eos not in EOS_CHOICES:
+            raise ValueError(f"eos must be one of {EOS_CHOICES}, got {self.eos!r}")
+        for name in ("eta_h", "cfl", "force_cfl", "h_tol"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+        if self.precision not in ("f64", "f32"):
+            raise ValueError(f"precision must be 'f64' or 'f32', got {self.precision!r}")
+        if int(self.h_iterations) < 1:
+            raise ValueError(f"h_iterations must be >= 1, got {self.h_iterations}")
+
+    @property
+    def h_tolerance(self) -> float:
+        """``h_tol``, floored at 1e-5 in float32 (whose round-off is ~1e-7)."""
+        return self.h_tol if self.precision == "f64" else max(self.h_tol, 1e-5)
+
+    @property
+    def dtype(self):
+        return jnp.float64 if self.precision == "f64" else jnp.float32
+
+    @property
+    def kernel_obj(self):
+        from .kernels import get_kernel
+
+        return get_kernel(self.kernel)
+
+    def replace(self, **changes) -> Physics:
+        return dataclasses.replace(self, **changes)
+
+
+def validate_particles(p: Particles, physics: Physics, where: str = "particles") -> None:
+    """Host-side checks of an initial state, raising ValueError before anything compiles.
+
+    Checks shapes, finiteness, positive mass and h, and that every position lies in the
+    box ``[0, L)``. Messages name the field and the first offending particle.
+    """
+    pos = np.asarray(p.position)
+    if pos.ndim != 2:
+        raise ValueError(f"{where}: position must have shape [n, dim], got {pos.shape}")
+    n, dim = pos.shape
+    if dim != physics.dim:
+        raise ValueError(f"{where}: position has dim {dim} but physics.dim = {physics.dim}")
+    if n < 2:
+        raise ValueError(f"{where}: need at least 2 particles, got {n}")
+    shapes = {"velocity": (n, dim), "internal_energy": (n,), "mass": (n,),
+              "smoothing_length": (n,)}
+    for name, shape in shapes.items():
+        arr = np.asarray(getattr(p, name))
+        if arr.shape != shape:
+            raise ValueError(f"{where}: {name} must have shape {list(shape)} to match "
+                             f"position {list(pos.shape)}, got {list(arr.shape)}")
+    for name in ("position", "velocity", "internal_energy", "mass", "smoothing_length"):
+        arr = np.asarray(getattr(p, name))
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            i = int(np.argwhere(bad)[0][0])
+            raise ValueError(f"{where}: {name} must be finite; particle {i} has "
+                             f"{name} = {arr[i].tolist()}")
+    for name in ("mass", "smoothing_length"):
+        arr = np.asarray(getattr(p, name))
+        bad = arr <= 0
+        if bad.any():
+            i = int(np.argmax(bad))
+            label = "h" if name == "smoothing_length" else name
+            raise ValueError(f"{where}: {label} must be > 0; particle {i} has {label} = {arr[i]}")
+    e = np.asarray(p.internal_energy)
+    if (e < 0).any():
+        i = int(np.argmax(e < 0))
+        raise ValueError(f"{where}: internal_energy must be >= 0; particle {i} has e = {e[i]}")
+    box = np.asarray(physics.box)
+    outside = (pos < 0) | (pos >= box[None, :])
+    if outside.any():
+        i, k = (int(v) for v in np.argwhere(outside)[0])
+        raise ValueError(f"{where}: particle {i} is outside the box: position[{k}] = "
+                         f"{pos[i, k]} not in [0, {box[k]})")
+
+
+def validate_params(params: Params) -> None:
+    """Host-side checks of the differentiable parameters (concrete values only)."""
+    for name in ("alpha", "beta", "gamma"):
+        v = np.asarray(getattr(params, name))
+        if v.shape != ():
+            raise ValueError(f"params.{name} must be a scalar, got shape {v.shape}")
+        if not np.isfinite(v):
+            raise ValueError(f"params.{name} must be finite, got {v}")
+    if float(params.alpha) < 0 or float(params.beta) < 0:
+        raise ValueError(f"alpha and beta must be >= 0, got alpha={float(params.alpha)}, "
+                         f"beta={float(params.beta)}")
+    if float(params.gamma) <= 1:
+        raise ValueError(f"gamma must be > 1, got {float(params.gamma)}")

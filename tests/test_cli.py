@@ -1,0 +1,70 @@
+"""The command line: outputs, scene listing, one-line errors with exit codes."""
+
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxsph.cli import main
+
+
+def test_run_writes_summary_snapshot_and_plot(tmp_path, capsys):
+    out = tmp_path / "sod"
+    code = main(["run", "sod", "--n", "180", "--t-end", "0.05", "--set", "alpha=0.8",
+                 "--out", str(out), "--quiet"])
+    assert code == 0
+    text = capsys.readouterr().out
+    for word in ("L1 errors", "rho", "momentum", "energy", "steps", "import", "compile", "run"):
+        assert word in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["alpha"] == 0.8
+    assert summary["time"] == pytest.approx(0.05, abs=0)
+    assert set(summary["l1"]) >= {"rho", "v", "P", "e"}
+    assert set(summary["timings"]) >= {"import_s", "compile_s", "run_s"}
+    assert summary["steps"] > 0
+    with h5py.File(out / "final.h5") as f:
+        for name in ("position", "velocity", "density", "pressure", "internal_energy", "mass",
+                     "smoothing_length"):
+            assert name in f
+            assert f[name].shape[0] == 360
+        assert f.attrs["time"] == pytest.approx(0.05, abs=0)
+        assert f.attrs["dim"] == 1
+        assert f.attrs["gamma"] == pytest.approx(1.4)
+        np.testing.assert_allclose(f.attrs["box"], [2.0])
+        x = f["position"][:, 0]
+        assert x.min() >= -0.5 and x.max() < 1.5  # physical coordinates
+    png = (out / "profiles.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_scenes_lists_parameters_and_defaults(capsys):
+    assert main(["scenes"]) == 0
+    text = capsys.readouterr().out
+    for key in ("sod", "uniform", "rho_left", "v_left", "p_left", "rho_right", "v_right",
+                "p_right", "gamma", "1.4", "0.125"):
+        assert key in text
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["run", "nosuch"], "unknown scene 'nosuch'"),
+    (["run", "sod", "--set", "rho_left=-1"], "rho_left must be > 0"),
+    (["run", "sod", "--set", "bogus=1"], "unknown parameter(s) bogus"),
+    (["run", "sod", "--set", "n=abc"], "n must be an integer"),
+    (["run", "sod", "--set", "novalue"], "--set expects key=value"),
+])
+def test_bad_input_is_one_line_and_exit_2(argv, match, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert match in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_the_installed_command_reports_errors_without_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "jaxsph.cli", "run", "sod", "--set",
+                           "p_right=-0.1", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "jaxsph: error: p_right must be > 0 and finite, got -0.1"

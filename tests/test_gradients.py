@@ -1,0 +1,80 @@
+"""Gradients through a whole trajectory against central finite differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsph
+
+
+@pytest.fixture(scope="module")
+def sod_small():
+    scene = jaxsph.make_scene("sod", n=90)
+    p, search, nbrs = jaxsph.prepare(scene.particles, scene.params, scene.physics)
+    nbrs = search.allocate(p.position, extra_capacity=4)
+    return scene, p, search, nbrs
+
+
+def _loss_fn(scene, p, search, nbrs, fixed_dt, k=79, checkpoint_every=None):
+    rho0 = jnp.where(jnp.arange(p.n) < 80, 1.0, 0.125)
+
+    def loss(alpha, beta, e_k):
+        params = jaxsph.Params(alpha, beta, scene.params.gamma)
+        q = jaxsph.Particles(p.position, p.velocity, p.internal_energy.at[k].set(e_k), p.mass,
+                             p.smoothing_length)
+        final, nb = jaxsph.simulate(q, params, scene.physics, search, nbrs, 40,
+                                    fixed_dt=fixed_dt, checkpoint_every=checkpoint_every)
+        kinetic = jnp.sum(final.particles.mass * final.particles.velocity[:, 0] ** 2)
+        return kinetic + 1e-3 * jnp.sum((final.derivs.density - rho0) ** 2)
+
+    return loss, (jnp.asarray(1.0), jnp.asarray(2.0), p.internal_energy[k])
+
+
+@pytest.mark.parametrize("fixed_dt", [2e-4, None], ids=["fixed-dt", "courant-dt"])
+def test_trajectory_gradient_matches_finite_differences(sod_small, fixed_dt):
+    """d loss / d (alpha, beta, e_79) through 40 steps, relative 1e-5.
+
+    With the Courant step the state component is left out: dt is a min over particles,
+    and on the uniform left state many particles tie for it, so perturbing one particle's
+    e breaks the tie and the loss has a genuine kink there (one-sided derivatives differ).
+    alpha and beta move all tied particles together, so the min stays smooth in them.
+    """
+    loss, args = _loss_fn(*sod_small, fixed_dt=fixed_dt)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
+    f = jax.jit(loss)
+    names = ("alpha", "beta", "e[79]") if fixed_dt is not None else ("alpha", "beta")
+    for i, name in enumerate(names):
+        eps = 1e-4 * abs(float(args[i]))
+        up = list(args)
+        down = list(args)
+        up[i] = args[i] + eps
+        down[i] = args[i] - eps
+        fd = (float(f(*up)) - float(f(*down))) / (2 * eps)
+        g = float(grads[i])
+        assert np.isfinite(g) and abs(g) > 0, name
+        assert abs(g - fd) <= 1e-5 * abs(fd), f"{name}: autodiff {g:.10e} vs FD {fd:.10e}"
+
+
+def test_checkpointed_gradient_equals_plain_gradient(sod_small):
+    loss, args = _loss_fn(*sod_small, fixed_dt=2e-4)
+    loss_ck, _ = _loss_fn(*sod_small, fixed_dt=2e-4, checkpoint_every=8)
+    g = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
+    g_ck = jax.jit(jax.grad(loss_ck, argnums=(0, 1, 2)))(*args)
+    np.testing.assert_allclose(np.asarray(g_ck), np.asarray(g), rtol=1e-12)
+
+
+def test_simulate_is_vmappable_over_params(sod_small):
+    """An ensemble over alpha in one vmapped call equals the runs one by one."""
+    scene, p, search, nbrs = sod_small
+
+    def final_kinetic(alpha):
+        params = jaxsph.Params(alpha, scene.params.beta, scene.params.gamma)
+        final, _ = jaxsph.simulate(p, params, scene.physics, search, nbrs, 10, fixed_dt=2e-4)
+        return jnp.sum(final.particles.mass * final.particles.velocity[:, 0] ** 2)
+
+    alphas = jnp.asarray([0.5, 1.0, 1.5])
+    batched = jax.jit(jax.vmap(final_kinetic))(alphas)
+    single = jnp.stack([jax.jit(final_kinetic)(a) for a in alphas])
+    np.testing.assert_allclose(np.asarray(batched), np.asarray(single), rtol=1e-12)
+    assert len(set(np.asarray(batched).tolist())) == 3

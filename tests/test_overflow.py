@@ -1,0 +1,46 @@
+"""A neighbour overflow forced mid-run is recovered, with the result of a large list."""
+
+import jax.numpy as jnp
+import numpy as np
+
+import jaxsph
+from jaxsph.integrate import NEIGHBOR_OVERFLOW
+
+
+def _converging_flow(n=16):
+    """A 2-D lattice whose x-velocity converges on x = 0 (periodic): neighbours pile up."""
+    dx = 1.0 / n
+    ax = (np.arange(n) + 0.5) * dx
+    pos = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
+    v = np.zeros_like(pos)
+    v[:, 0] = -0.6 * np.sin(2 * np.pi * pos[:, 0])
+    count = pos.shape[0]
+    physics = jaxsph.Physics(dim=2, box=(1.0, 1.0))
+    p = jaxsph.Particles(jnp.asarray(pos), jnp.asarray(v), jnp.full(count, 1.5),
+                         jnp.full(count, dx * dx), jnp.full(count, 1.2 * dx))
+    return p, physics
+
+
+def test_forced_overflow_is_recovered_and_matches_a_large_list():
+    p, physics = _converging_flow()
+    params = jaxsph.Params.create()
+    tight = jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10,
+                                 neighbor=jaxsph.NeighborSettings(capacity_multiplier=1.0))
+    roomy = jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10,
+                                 neighbor=jaxsph.NeighborSettings(capacity_multiplier=3.0))
+    assert roomy.stats.reallocations == 0
+    assert tight.stats.reallocations >= 1
+    overflow_steps = [s for s, code in tight.stats.recovered_at if code & NEIGHBOR_OVERFLOW]
+    final_step = int(tight.final.step)
+    assert overflow_steps and all(0 < s < final_step for s in overflow_steps)  # mid-run
+    _, _, first = jaxsph.prepare(p, params, physics,
+                                 jaxsph.NeighborSettings(capacity_multiplier=1.0))
+    assert tight.stats.neighbor_capacity > first.idx.shape[1]  # the list grew
+    assert int(tight.final.step) == int(roomy.final.step)
+    a, b = tight.final.particles, roomy.final.particles
+    for field in ("position", "velocity", "internal_energy", "smoothing_length"):
+        x = np.asarray(getattr(b, field))
+        np.testing.assert_allclose(np.asarray(getattr(a, field)), x, rtol=1e-12,
+                                   atol=1e-12 * np.max(np.abs(x)), err_msg=field)
+    # The flow really compressed: the densest particle gained neighbours.
+    assert float(jnp.max(tight.final.derivs.density)) > 1.3
