@@ -21,6 +21,7 @@ from .integrate import (  # noqa: E402
     make_step,
     prepare,
     simulate,
+    simulation_status,
 )
 from .integrate import run as run_particles  # noqa: E402
 from .kernels import KERNELS, Kernel, get_kernel  # noqa: E402
@@ -57,4 +58,5 @@ __all__ = [
     "run_particles",
     "scene_parameters",
     "simulate",
+    "simulation_status",
 ]

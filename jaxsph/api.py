@@ -38,6 +38,7 @@ class Result:
     frames: list[dict]
     summary: dict
     stats: RunStats
+    final_frame: dict | None = None  # the last frame in the box frame (for the writers)
 
 
 def _split_options(overrides: dict[str, Any]) -> tuple[dict, dict]:
@@ -106,7 +107,7 @@ def _to_physical(frame: dict, origin) -> dict:
 def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None = None,
         precision: str = "f64", out: str | Path | None = None, progress: bool = False,
         save_frames: bool = True, neighbor: NeighborSettings | None = None,
-        **overrides: Any) -> Result:
+        timings: dict | None = None, **overrides: Any) -> Result:
     """Run a scene, like ``jaxsph run SCENE`` on the command line.
 
     Args:
@@ -118,6 +119,7 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
         progress: show a progress bar.
         save_frames: keep a frame after every chunk.
         neighbor: neighbour-list sizing (or the options below).
+        timings: extra entries for the summary's timings (the CLI adds ``import_s``).
         **overrides: scene parameters, physics options (kernel, formulation, eta_h, ...),
             ``alpha``/``beta``, and run options ``fixed_dt``, ``chunk_steps``, ``max_steps``,
             ``dt_min``, ``capacity_multiplier``, ``cutoff_margin``, ``skin``,
@@ -188,12 +190,13 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
     finally:
         if bar is not None:
             bar.close()
-    wall = {"total_s": _time.perf_counter() - t_start}
+    wall = {"total_s": _time.perf_counter() - t_start} | (timings or {})
+    scene = replace(scene, physics=result.physics)  # as run (h_iterations may have grown)
     summary = summarize(scene, result.frames, result.stats, precision, wall)
     frames = [_to_physical(f, scene.origin) for f in result.frames] if save_frames else [
         _to_physical(result.frames[-1], scene.origin)]
     res = Result(scene=scene, final=result.final, frames=frames, summary=summary,
-                 stats=result.stats)
+                 stats=result.stats, final_frame=result.frames[-1])
     if out_dir is not None:
         write_outputs(res, out_dir)
     return res
@@ -206,7 +209,7 @@ def write_outputs(res: Result, out_dir: str | Path) -> None:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     scene = res.scene
-    last_box = integrate.frame_of(res.final)
+    last_box = res.final_frame
     write_snapshot(out_dir / "final.h5", last_box, box=scene.physics.box, origin=scene.origin,
                    gamma=float(scene.params.gamma))
     plot_profiles(out_dir / "profiles.png", last_box, scene.origin,

@@ -38,8 +38,9 @@ def print_summary(s: dict) -> None:
           f"t = {s['time']:.6g}, {s['steps']} steps, {s['precision']}")
     if s.get("l1"):
         l1 = s["l1"]
-        lo, hi = s["l1_region"]
-        print(f"L1 errors vs exact over x in [{lo}, {hi}] ({l1['particles']} particles):")
+        where = "all particles" if s["l1_region"] is None else (
+            "x in [{}, {}]".format(*s["l1_region"]))
+        print(f"L1 errors vs exact over {where} ({l1['particles']} particles):")
         print("  " + "  ".join(f"{k} {_fmt(l1[k])}" for k in ("rho", "v", "P", "e")))
     elif s.get("note"):
         print(s["note"])
@@ -85,10 +86,8 @@ def cmd_run(args, import_s: float) -> int:
     if args.t_end is not None:
         overrides["t_end"] = args.t_end
     out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}")
-    res = api.run(args.scene, precision=args.precision, out=None, progress=not args.quiet,
-                  **overrides)
-    res.summary["timings"]["import_s"] = import_s
-    api.write_outputs(res, out)
+    res = api.run(args.scene, precision=args.precision, out=out, progress=not args.quiet,
+                  timings={"import_s": import_s}, **overrides)
     print_summary(res.summary)
     print(f"wrote {out}/summary.json, {out}/final.h5, {out}/profiles.png")
     return 0

@@ -51,6 +51,7 @@ NEIGHBOR_OVERFLOW = 2
 H_BEYOND_CUTOFF = 4
 DT_COLLAPSE = 8
 H_NOT_CONVERGED = 16
+NEGATIVE_ENERGY = 32
 
 
 class SimState(eqx.Module):
@@ -58,8 +59,10 @@ class SimState(eqx.Module):
 
     Attributes:
         particles: r, v, e, m, h at ``time``.
-        derivs: a, de/dt, rho, P, c, ... from the last force evaluation (at the predicted
-            mid-step state), used by the next DRIFT1 and for the next dt.
+        derivs: a, de/dt, rho, P, c, ... from the last force evaluation, which ran at the
+            predicted mid-step state (r + v dt/2, v_pred, e_pred); used by the next DRIFT1
+            and for the next dt. For rho and P at ``time`` itself use
+            :func:`make_observer` (the saved frames do).
         time: scalar.
         step: scalar int, steps taken.
     """
@@ -186,6 +189,17 @@ def simulate(particles: Particles, params: Params, physics: Physics, search: Nei
     return carry[0], carry[1], saved
 
 
+def simulation_status(state: SimState, nbrs, search: NeighborSearch, physics: Physics) -> int:
+    """Status bits of a :func:`simulate` result (host side); 0 means clean.
+
+    :func:`simulate` does no host checks, so call this on its output: it reports a
+    neighbour overflow (sticky in ``nbrs``), h grown past the list's cutoff, a non-finite
+    or negative-energy state and an unconverged h solve, as the bits of this module.
+    """
+    code, _ = _status_of(state, nbrs, search, physics, jnp.asarray(0.0, state.time.dtype))
+    return int(code)
+
+
 # ----------------------------------------------------------------------------- host driver
 
 
@@ -217,9 +231,16 @@ class RunResult:
     physics: Physics | None = None
 
 
-def frame_of(state: SimState) -> dict:
-    """A host copy of the fields a user saves (numpy arrays, box frame)."""
+def frame_of(state: SimState, observed: dict | None = None) -> dict:
+    """A host copy of the fields a user saves (numpy arrays, box frame).
+
+    ``observed`` holds density, pressure and h evaluated at the state itself (see
+    :func:`make_observer`); without it they come from the last CALCFORCE, which ran at the
+    predicted mid-step state (exact only for the bootstrap state).
+    """
     p, d = state.particles, state.derivs
+    obs = observed or {"density": d.density, "pressure": d.pressure,
+                       "smoothing_length": p.smoothing_length}
     return {
         "time": float(state.time),
         "step": int(state.step),
@@ -227,10 +248,47 @@ def frame_of(state: SimState) -> dict:
         "velocity": np.asarray(p.velocity),
         "internal_energy": np.asarray(p.internal_energy),
         "mass": np.asarray(p.mass),
-        "smoothing_length": np.asarray(p.smoothing_length),
-        "density": np.asarray(d.density),
-        "pressure": np.asarray(d.pressure),
+        "smoothing_length": np.asarray(obs["smoothing_length"]),
+        "density": np.asarray(obs["density"]),
+        "pressure": np.asarray(obs["pressure"]),
     }
+
+
+def make_observer(physics: Physics, search: NeighborSearch) -> Callable:
+    """``observe(state, nbrs, params) -> dict``: rho, P, c and h at the state's own time.
+
+    The integrator's density comes from the mid-step CALCFORCE; output frames need the
+    density and pressure of the end-of-step positions and energies, so this runs one
+    density pass (with the h solve) there. Host function; compiles once per list shape.
+    """
+    from .neighbors import pair_geometry
+    from .physics.density import compute_density
+    from .physics.eos import pressure_and_sound_speed
+
+    displacement, _ = make_space(physics)
+
+    def evaluate(p: Particles, idx, params):
+        pairs = pair_geometry(p.position, idx, displacement)
+        dens = compute_density(pairs, p.mass, p.smoothing_length, physics)
+        P, c = pressure_and_sound_speed(dens.density, p.internal_energy, params, physics)
+        return {"density": dens.density, "pressure": P, "sound_speed": c,
+                "smoothing_length": dens.smoothing_length}
+
+    @jax.jit
+    def with_update(state, nbrs, params):
+        nb = search.update(state.particles.position, nbrs)
+        return evaluate(state.particles, nb.idx, params), nb.did_buffer_overflow
+
+    fresh = jax.jit(evaluate)
+
+    def observe(state: SimState, nbrs, params: Params) -> dict:
+        out, overflow = with_update(state, nbrs, params)
+        if bool(overflow):
+            nb = search.allocate(state.particles.position)
+            out = fresh(state.particles, nb.idx, params)
+        return out
+
+    return observe
 
 
 def _tree_where(keep, new, old):
@@ -245,9 +303,13 @@ def _status_of(state: SimState, nbrs, search: NeighborSearch, physics: Physics, 
         & jnp.isfinite(p.internal_energy) & jnp.isfinite(p.smoothing_length)
         & jnp.isfinite(d.density) & jnp.isfinite(d.pressure)
         & jnp.all(jnp.isfinite(d.accel), axis=1) & jnp.isfinite(d.dedt))
+    per_particle = per_particle & jnp.isfinite(d.sound_speed)
     nonfinite = ~jnp.all(per_particle) | ~jnp.isfinite(state.time)
     code = jnp.where(nonfinite, NONFINITE, 0)
     particle = jnp.where(nonfinite, jnp.argmin(per_particle), -1)
+    negative = p.internal_energy < 0
+    code = code | jnp.where(jnp.any(negative), NEGATIVE_ENERGY, 0)
+    particle = jnp.where((particle < 0) & jnp.any(negative), jnp.argmax(negative), particle)
     code = code | jnp.where(nbrs.did_buffer_overflow, NEIGHBOR_OVERFLOW, 0)
     support = physics.kernel_obj.support
     beyond = support * jnp.max(p.smoothing_length) > search.r_cutoff
@@ -351,7 +413,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         fixed_dt: float | None = None, chunk_steps: int = 100, max_steps: int = 10_000_000,
         dt_min: float | None = None, neighbor: NeighborSettings | None = None,
         save_frames: bool = True, progress: Callable[[SimState], None] | None = None,
-        max_retries: int = 20) -> RunResult:
+        max_retries: int = 20, max_h_raises: int = 4) -> RunResult:
     """Run from ``particles`` to ``t_end`` with host checks after every chunk.
 
     Args:
@@ -360,10 +422,13 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         fixed_dt: a fixed step instead of the Courant criterion.
         chunk_steps: steps per compiled chunk (and per saved frame).
         max_steps: stop with an error past this many steps.
-        dt_min: smallest admissible step; default ``1e-6`` of the first step.
+        dt_min: smallest admissible step; default ``1e-6`` of the first step (0 with
+            ``fixed_dt``).
         neighbor: neighbour-list sizing.
         save_frames: keep a frame at the start and after every chunk.
         progress: called with the state after every chunk.
+        max_retries: re-runs of one chunk (neighbour trouble) before giving up.
+        max_h_raises: times the Newton iterations of the h solve may grow by 2.
 
     Raises:
         ValueError: bad input (before anything compiles).
@@ -389,24 +454,35 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     first_dt = fixed_dt if fixed_dt is not None else float(state.derivs.dt)
     if not np.isfinite(float(state.derivs.dt)) and fixed_dt is None:
         first_dt = t_end
-    dt_min = 1e-6 * first_dt if dt_min is None else dt_min
+    if dt_min is None:  # with a fixed step the criteria only advise; nothing collapses
+        dt_min = 1e-6 * first_dt if fixed_dt is None else 0.0
     frames = [frame_of(state)] if save_frames else []
     t_end_arr = jnp.asarray(t_end, dtype)
     dt_min_arr = jnp.asarray(dt_min, dtype)
     compiled = {}
+    observers = {}
 
     def get_chunk(search, physics, nbrs):
-        key = (id(search), physics, nbrs.idx.shape,
-               None if nbrs.cell_list_capacity is None else nbrs.cell_list_capacity)
+        # The dict values hold ``search`` alive, so its id cannot be reused meanwhile.
+        key = (id(search), physics, nbrs.idx.shape, nbrs.cell_list_capacity)
         if key not in compiled:
             fn = jax.jit(make_chunk(physics, search, chunk_steps, fixed_dt))
             t0 = _time.perf_counter()
-            compiled[key] = fn.lower(state, nbrs, params, t_end_arr, dt_min_arr).compile()
+            compiled[key] = (search, fn.lower(state, nbrs, params, t_end_arr,
+                                              dt_min_arr).compile())
             stats.compile_s += _time.perf_counter() - t0
-        return compiled[key]
+        return compiled[key][1]
+
+    def observe(state, nbrs, params):
+        key = (id(search), physics)
+        if key not in observers:
+            observers[key] = (search, make_observer(physics, search))
+        return observers[key][1](state, nbrs, params)
 
     retries = 0
-    while float(state.time) < t_end:
+    recoverable = NEIGHBOR_OVERFLOW | H_BEYOND_CUTOFF | H_NOT_CONVERGED
+    t_stop = float(t_end_arr)  # t_end as the run's dtype represents it (f32 rounds it)
+    while float(state.time) < t_stop:
         if int(state.step) >= max_steps:
             raise SimulationError(f"stopped after max_steps = {max_steps} steps at t = "
                                   f"{float(state.time):.6g} < t_end = {t_end}",
@@ -419,25 +495,25 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         status = int(status)
         stats.run_s += _time.perf_counter() - t0
         bad_step, bad_particle = int(bad_step), int(bad_particle)
-        if status & NONFINITE:
-            msg = (f"non-finite value at step {bad_step} (t = {float(new_state.time):.6g}), "
-                   f"particle {bad_particle}; the last good state is step {bad_step - 1}")
-            raise SimulationError(msg, cause="nonfinite", step=bad_step, particle=bad_particle,
-                                  last_good=new_state, frames=frames)
-        if status & DT_COLLAPSE:
-            dt_bad = float(new_state.derivs.dt)
-            msg = (f"time step collapsed below dt_min = {dt_min:.3g} at step {bad_step} "
-                   f"(t = {float(new_state.time):.6g}), set by particle {bad_particle}; "
-                   f"last dt = {dt_bad:.3g}")
-            raise SimulationError(msg, cause="dt_collapse", step=bad_step,
-                                  particle=bad_particle, last_good=new_state, frames=frames)
-        if status & (NEIGHBOR_OVERFLOW | H_BEYOND_CUTOFF | H_NOT_CONVERGED):
+        # Recoverable list trouble first: a truncated list can itself cause the other
+        # flags. An h solve that fails on non-finite values is not worth retrying.
+        if status & NONFINITE and not status & (NEIGHBOR_OVERFLOW | H_BEYOND_CUTOFF):
+            status &= ~H_NOT_CONVERGED
+        if status & H_NOT_CONVERGED and stats.h_iteration_raises >= max_h_raises:
+            raise SimulationError(
+                f"the smoothing-length solve did not reach h_tol = {physics.h_tolerance:g} at "
+                f"step {bad_step} even with {physics.h_iterations} Newton iterations",
+                cause="h_solve", step=bad_step, particle=bad_particle, last_good=new_state,
+                frames=frames)
+        if status & recoverable:
             retries += 1
             stats.retried_chunks += 1
             if retries > max_retries:
+                what = ("the smoothing-length solve did not converge"
+                        if status & H_NOT_CONVERGED else "neighbour-list trouble persisted")
                 raise SimulationError(
-                    f"could not recover from neighbour-list trouble (status {status}) after "
-                    f"{max_retries} retries at step {bad_step}", cause="neighbors",
+                    f"{what} (status {status}) after {max_retries} retries at step {bad_step}",
+                    cause="h_solve" if status & H_NOT_CONVERGED else "neighbors",
                     step=bad_step, particle=bad_particle, last_good=new_state, frames=frames)
             stats.recovered_at.append((bad_step, status))
             if status & H_NOT_CONVERGED:
@@ -448,31 +524,59 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
                 # is the step before; grow from the larger of the two).
                 h_max = max(float(jnp.max(new_state.particles.smoothing_length)),
                             search.r_cutoff / physics.kernel_obj.support) * 1.1
-                search = make_neighbor_search(physics, h_max, settings)
+                try:
+                    search = make_neighbor_search(physics, h_max, settings)
+                except ValueError as err:
+                    raise SimulationError(
+                        f"h grew past what the box allows at step {bad_step} (particle "
+                        f"{bad_particle}): {err}", cause="h_too_large", step=bad_step,
+                        particle=bad_particle, last_good=new_state, frames=frames) from None
                 nbrs = search.allocate(state.particles.position)
                 stats.cutoff_rebuilds += 1
             elif status & NEIGHBOR_OVERFLOW:
                 nbrs = _grow(search, state, new_state, nbrs)
                 stats.reallocations += 1
             continue  # run the chunk again from its start
+        if status & NONFINITE:
+            msg = (f"non-finite value at step {bad_step}, particle {bad_particle}; the last "
+                   f"good state is step {bad_step - 1} at t = {float(new_state.time):.6g}")
+            raise SimulationError(msg, cause="nonfinite", step=bad_step, particle=bad_particle,
+                                  last_good=new_state, frames=frames)
+        if status & NEGATIVE_ENERGY:
+            msg = (f"negative internal energy at step {bad_step}, particle {bad_particle}; the "
+                   f"last good state is step {bad_step - 1} at t = {float(new_state.time):.6g}")
+            raise SimulationError(msg, cause="negative_energy", step=bad_step,
+                                  particle=bad_particle, last_good=new_state, frames=frames)
+        if status & DT_COLLAPSE:
+            msg = (f"time step collapsed below dt_min = {dt_min:.3g} at step {bad_step} "
+                   f"(after t = {float(new_state.time):.6g}), set by particle {bad_particle}")
+            raise SimulationError(msg, cause="dt_collapse", step=bad_step,
+                                  particle=bad_particle, last_good=new_state, frames=frames)
+        if int(new_state.step) == int(state.step):
+            raise SimulationError(  # a guard: a clean chunk must advance
+                f"a chunk made no progress at t = {float(state.time):.9g} < t_end = {t_stop}",
+                cause="stalled", step=int(state.step), particle=None, last_good=state,
+                frames=frames)
         retries = 0
         state, nbrs = new_state, new_nbrs
         stats.chunks += 1
-        if save_frames:
-            frames.append(frame_of(state))
+        if save_frames or float(state.time) >= t_stop:
+            frames.append(frame_of(state, observe(state, nbrs, params)))
         if progress is not None:
             progress(state)
     stats.steps = int(state.step)
     stats.neighbor_capacity = int(nbrs.idx.shape[1])
     stats.r_cutoff = search.r_cutoff
+    if not frames or frames[-1]["step"] != int(state.step):
+        frames.append(frame_of(state, observe(state, nbrs, params)))
     return RunResult(final=state, frames=frames, stats=stats, physics=physics)
 
 
 def _grow(search: NeighborSearch, start: SimState, frozen: SimState, old):
-    """A list allocated at the chunk start, large enough for where the overflow happened.
+    """A list allocated at the chunk start, larger than the one that overflowed.
 
-    The target capacity is the larger of what the positions at the overflow need (with
-    the usual headroom) and 1.5 times the old capacity.
+    The target capacity is the larger of what the last good (frozen) state needs, with the
+    usual headroom, and 1.5 times the old capacity, so each retry grows the list.
     """
     at_overflow = search.allocate(frozen.particles.position)
     need = max(at_overflow.idx.shape[1], int(np.ceil(1.5 * old.idx.shape[1])))

@@ -109,15 +109,27 @@ def test_a_run_that_blows_up_names_step_and_particle_and_keeps_the_last_state(tm
     with pytest.raises(jaxsph.SimulationError) as info:
         jaxsph.run("sod", n=90, fixed_dt=0.02, out=tmp_path)
     err = info.value
-    assert err.cause == "nonfinite"
-    assert f"non-finite value at step {err.step}" in str(err)
-    assert f"particle {err.particle}" in str(err)
+    assert err.cause == "negative_energy"  # the first sign of trouble: e < 0 after a kick
+    assert f"negative internal energy at step {err.step}" in str(err)
+    assert f"particle {err.particle};" in str(err)
     assert err.step >= 1 and 0 <= err.particle < 180
     snap = read_snapshot(tmp_path / "last_good.h5")
     assert snap["step"] == err.step - 1
     for name in ("position", "velocity", "density", "internal_energy"):
         assert np.all(np.isfinite(snap[name])), name
     assert np.all(np.isfinite(np.asarray(err.last_good.particles.velocity)))
+
+
+def test_non_finite_values_stop_the_run_with_step_and_particle():
+    # Velocities of 1e160 sound speeds: beta mu^2 in the viscosity overflows to inf.
+    with pytest.raises(jaxsph.SimulationError) as info:
+        jaxsph.run("uniform", dim=1, n=16, velocity_noise=1e160, fixed_dt=1e-3)
+    err = info.value
+    assert err.cause == "nonfinite"
+    assert f"non-finite value at step {err.step}, particle {err.particle};" in str(err)
+    last = err.last_good.particles
+    assert np.all(np.isfinite(np.asarray(last.position)))
+    assert int(err.last_good.step) == err.step - 1
 
 
 def test_collapsing_time_step_stops_with_its_cause():

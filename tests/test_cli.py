@@ -68,3 +68,25 @@ def test_the_installed_command_reports_errors_without_traceback(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip() == "jaxsph: error: p_right must be > 0 and finite, got -0.1"
+
+
+def test_failed_run_exits_3_and_keeps_the_last_good_state(tmp_path, capsys):
+    out = tmp_path / "blowup"
+    code = main(["run", "sod", "--n", "90", "--set", "fixed_dt=0.02", "--out", str(out),
+                 "--quiet"])
+    assert code == 3
+    err = capsys.readouterr().err
+    assert ("non-finite value at step" in err or "negative internal energy at step" in err)
+    assert "particle" in err
+    assert err.count("\n") == 1
+    with h5py.File(out / "last_good.h5") as f:
+        assert np.all(np.isfinite(f["density"][...]))
+        assert f.attrs["step"] >= 0
+
+
+def test_viscosity_can_be_switched_off_from_the_command_line(tmp_path):
+    out = tmp_path / "inviscid"
+    assert main(["run", "uniform", "--set", "dim=1", "--n", "32", "--t-end", "0.01",
+                 "--set", "viscosity=none", "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["physics"]["viscosity"] is None

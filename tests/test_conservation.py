@@ -11,7 +11,10 @@ from jaxsph.metrics import observed_order
 
 @pytest.mark.parametrize("formulation", ["gradh", "averaged"])
 def test_sod_conserves_linear_momentum_to_round_off(formulation):
-    res = jaxsph.run("sod", n=180, t_end=0.1, formulation=formulation, chunk_steps=25)
+    # Moving states: the default Sod box is mirror-symmetric, so its total momentum would
+    # stay zero even for a non-conservative force; these states break the symmetry.
+    res = jaxsph.run("sod", n=180, t_end=0.1, formulation=formulation, chunk_steps=25,
+                     v_left=0.3, v_right=-0.1)
     frames = res.frames
     scale = max(np.sum(f["mass"] * np.abs(f["velocity"][:, 0])) for f in frames)
     assert scale > 0.05  # the flow does move
@@ -19,6 +22,23 @@ def test_sod_conserves_linear_momentum_to_round_off(formulation):
     drift = max(np.linalg.norm(total_momentum(f) - p0) for f in frames)
     assert drift / scale < 1e-12
     assert res.summary["conservation"]["momentum"]["relative_change"] < 1e-12
+
+
+def test_noisy_2d_lattice_conserves_linear_momentum_to_round_off():
+    res = jaxsph.run("uniform", dim=2, n=16, t_end=0.1, velocity_noise=0.3, seed=3,
+                     chunk_steps=20)
+    frames = res.frames
+    scale = max(np.sum(f["mass"] * np.linalg.norm(f["velocity"], axis=1)) for f in frames)
+    p0 = total_momentum(frames[0])
+    drift = max(np.linalg.norm(total_momentum(f) - p0) for f in frames)
+    assert drift / scale < 1e-12
+    # The flow is not trivially symmetric: momentum of the left half changes.
+    left0 = frames[0]["position"][:, 0] < 0.5
+    half0 = total_momentum({k: v[left0] for k, v in frames[0].items() if k in ("mass",
+                                                                                "velocity")})
+    half1 = total_momentum({k: v[left0] for k, v in frames[-1].items() if k in ("mass",
+                                                                                 "velocity")})
+    assert np.linalg.norm(half1 - half0) > 1e3 * drift
 
 
 def _energy_error(dt, n=180, t_end=0.06, **kw):
@@ -62,7 +82,9 @@ def test_uniform_medium_stays_at_rest(dim, n):
     assert float(jnp.max(jnp.abs(final.particles.velocity))) <= 1e-12
     assert float(jnp.max(jnp.abs(final.derivs.accel))) <= 1e-12
     assert float(jnp.max(jnp.abs(final.particles.position - p.position))) <= 1e-12
-    np.testing.assert_allclose(final.derivs.density, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(final.derivs.density, state0.derivs.density, rtol=1e-12)
+    assert float(jnp.max(jnp.abs(final.particles.internal_energy
+                                 - p.internal_energy))) <= 1e-12
 
 
 def test_permuting_particles_gives_the_same_result():

@@ -19,8 +19,8 @@ def sod_small():
 def _loss_fn(scene, p, search, nbrs, fixed_dt, k=79, checkpoint_every=None):
     rho0 = jnp.where(jnp.arange(p.n) < 80, 1.0, 0.125)
 
-    def loss(alpha, beta, e_k):
-        params = jaxsph.Params(alpha, beta, scene.params.gamma)
+    def loss(alpha, beta, e_k, gamma):
+        params = jaxsph.Params(alpha, beta, gamma)
         q = jaxsph.Particles(p.position, p.velocity, p.internal_energy.at[k].set(e_k), p.mass,
                              p.smoothing_length)
         final, nb = jaxsph.simulate(q, params, scene.physics, search, nbrs, 40,
@@ -28,12 +28,12 @@ def _loss_fn(scene, p, search, nbrs, fixed_dt, k=79, checkpoint_every=None):
         kinetic = jnp.sum(final.particles.mass * final.particles.velocity[:, 0] ** 2)
         return kinetic + 1e-3 * jnp.sum((final.derivs.density - rho0) ** 2)
 
-    return loss, (jnp.asarray(1.0), jnp.asarray(2.0), p.internal_energy[k])
+    return loss, (jnp.asarray(1.0), jnp.asarray(2.0), p.internal_energy[k], scene.params.gamma)
 
 
 @pytest.mark.parametrize("fixed_dt", [2e-4, None], ids=["fixed-dt", "courant-dt"])
 def test_trajectory_gradient_matches_finite_differences(sod_small, fixed_dt):
-    """d loss / d (alpha, beta, e_79) through 40 steps, relative 1e-5.
+    """d loss / d (alpha, beta, e_79, gamma) through 40 steps, relative 1e-5.
 
     With the Courant step the state component is left out: dt is a min over particles,
     and on the uniform left state many particles tie for it, so perturbing one particle's
@@ -41,10 +41,16 @@ def test_trajectory_gradient_matches_finite_differences(sod_small, fixed_dt):
     alpha and beta move all tied particles together, so the min stays smooth in them.
     """
     loss, args = _loss_fn(*sod_small, fixed_dt=fixed_dt)
-    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
     f = jax.jit(loss)
-    names = ("alpha", "beta", "e[79]") if fixed_dt is not None else ("alpha", "beta")
+    scene, p, search, nbrs = sod_small
+    final, nb = jaxsph.simulate(p, scene.params, scene.physics, search, nbrs, 40,
+                                fixed_dt=fixed_dt)
+    assert jaxsph.simulation_status(final, nb, search, scene.physics) == 0
+    names = ("alpha", "beta", "e[79]", "gamma")
     for i, name in enumerate(names):
+        if fixed_dt is None and name == "e[79]":
+            continue
         eps = 1e-4 * abs(float(args[i]))
         up = list(args)
         down = list(args)
@@ -59,8 +65,8 @@ def test_trajectory_gradient_matches_finite_differences(sod_small, fixed_dt):
 def test_checkpointed_gradient_equals_plain_gradient(sod_small):
     loss, args = _loss_fn(*sod_small, fixed_dt=2e-4)
     loss_ck, _ = _loss_fn(*sod_small, fixed_dt=2e-4, checkpoint_every=8)
-    g = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
-    g_ck = jax.jit(jax.grad(loss_ck, argnums=(0, 1, 2)))(*args)
+    g = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
+    g_ck = jax.jit(jax.grad(loss_ck, argnums=(0, 1, 2, 3)))(*args)
     np.testing.assert_allclose(np.asarray(g_ck), np.asarray(g), rtol=1e-12)
 
 

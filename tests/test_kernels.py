@@ -111,3 +111,26 @@ def test_unknown_kernel_is_an_error():
 
     with pytest.raises(ValueError, match="unknown kernel 'gauss'"):
         get_kernel("gauss")
+
+
+def test_m6_and_wendland_match_their_formulas():
+    """Tabulated shapes written out here (Dehnen & Aly 2012 for Wendland C2)."""
+    q = np.linspace(0, 3.5, 141)
+    h = 1.1
+
+    def m6(q):
+        a, b, c = (np.clip(s - q, 0, None) for s in (3.0, 2.0, 1.0))
+        return a**5 - 6 * b**5 + 15 * c**5
+
+    def wendland(q, dim):
+        s = np.clip(1 - q / 2, 0, None)
+        return s**3 * (1 + 1.5 * q) if dim == 1 else s**4 * (1 + 2 * q)
+
+    sig6 = {1: 1 / 120, 2: 7 / (478 * np.pi), 3: 1 / (120 * np.pi)}
+    sigw = {1: 5 / 8, 2: 7 / (4 * np.pi), 3: 21 / (16 * np.pi)}
+    for dim in DIMS:
+        np.testing.assert_allclose(KERNELS["m6"].w(jnp.asarray(q * h), h, dim),
+                                   sig6[dim] / h**dim * m6(q), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(KERNELS["wendland_c2"].w(jnp.asarray(q * h), h, dim),
+                                   sigw[dim] / h**dim * wendland(q, dim), rtol=1e-12,
+                                   atol=1e-15)

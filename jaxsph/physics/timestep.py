@@ -20,7 +20,10 @@ def courant_dt(h: Array, c: Array, mu_max: Array, accel: Array, params: Params,
     else:
         signal = c + 1.2 * (params.alpha * c + params.beta * mu_max)
     inf = jnp.asarray(jnp.inf, h.dtype)
-    dt_c = jnp.where(signal > 0, h / jnp.where(signal > 0, signal, 1.0), inf)
+    # signal == 0 (cold gas at rest) imposes no limit; a NaN signal stays NaN so that the
+    # host check sees it instead of the particle silently dropping out of the minimum.
+    still = signal == 0
+    dt_c = jnp.where(still, inf, h / jnp.where(still, 1.0, signal))
     amag2 = jnp.sum(accel * accel, axis=-1)
     ok = amag2 > 0
     # sqrt(h/|a|), written with the guard so that its gradient is finite at a = 0.

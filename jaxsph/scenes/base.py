@@ -20,6 +20,7 @@ from ..state import Params, Particles, Physics
 PHYSICS_OPTIONS = ("kernel", "formulation", "adaptive_h", "eta_h", "h_iterations", "h_tol",
                    "viscosity", "eos", "cfl", "force_cfl")
 PARAM_OPTIONS = ("alpha", "beta")
+NULLABLE = ("viscosity",)  # options that accept "none" to switch a term off
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,12 @@ def make_scene(name: str, **overrides: Any) -> Scene:
     params_kw = {}
     for key, default in valid.items():
         if key in overrides:
-            value = _coerce(key, overrides[key], default)
+            raw = overrides[key]
+            if key in NULLABLE and (raw is None or (
+                    isinstance(raw, str) and raw.strip().lower() in ("none", "off", "null"))):
+                value = None
+            else:
+                value = _coerce(key, raw, default)
         else:
             value = default
         if key in PHYSICS_OPTIONS:

@@ -71,7 +71,12 @@ def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: 
     left = RiemannState(rho_left, v_left, p_left)
     right = RiemannState(rho_right, v_right, p_right)
     speeds = wave_speeds(left, right, gamma)  # validates the states (vacuum etc.)
-    mirror = wave_speeds(right, left, gamma)  # the reversed problem at x = 1
+    try:
+        mirror = wave_speeds(right, left, gamma)  # the reversed problem at x = 1
+    except ValueError as err:
+        raise ValueError(f"the mirrored periodic box's second interface (x = 1, the right "
+                         f"state left of the left state) is not a valid Riemann problem: "
+                         f"{err}") from None
 
     physics = Physics(dim=1, box=(2.0,), **(physics_options or {}))
     dxl, dxr = 0.5 / nl, 0.5 / nr
