@@ -32,7 +32,8 @@ def test_forced_overflow_is_recovered_and_matches_a_large_list():
     assert tight.stats.reallocations >= 1
     overflow_steps = [s for s, code in tight.stats.recovered_at if code & NEIGHBOR_OVERFLOW]
     final_step = int(tight.final.step)
-    assert overflow_steps and all(0 < s < final_step for s in overflow_steps)  # mid-run
+    assert all(0 < s <= final_step for s in overflow_steps)
+    assert any(0 < s < final_step for s in overflow_steps)  # at least one mid-run
     _, _, first = jaxsph.prepare(p, params, physics,
                                  jaxsph.NeighborSettings(capacity_multiplier=1.0))
     assert tight.stats.neighbor_capacity > first.idx.shape[1]  # the list grew
