@@ -22,7 +22,6 @@ import importlib.util
 import sys
 import types
 from dataclasses import dataclass
-from functools import partial
 
 import equinox as eqx
 import jax
@@ -235,14 +234,3 @@ def make_neighbor_search(physics: Physics, max_h: float,
     )
     return NeighborSearch(physics=physics, r_cutoff=r_cut, settings=settings, fns=fns,
                           embed_1d=embed_1d)
-
-
-@partial(jax.jit, static_argnames=("n",))
-def _count(idx: Array, n: int) -> Array:
-    return jnp.sum(idx < n, axis=1)
-
-
-def neighbor_counts(nbrs: partition.NeighborList) -> np.ndarray:
-    """Filled slots per particle (host helper for diagnostics)."""
-    idx = nbrs.idx
-    return np.asarray(_count(idx, idx.shape[0]))
