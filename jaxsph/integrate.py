@@ -302,8 +302,8 @@ def _status_of(state: SimState, nbrs, search: NeighborSearch, physics: Physics, 
         jnp.all(jnp.isfinite(p.position), axis=1) & jnp.all(jnp.isfinite(p.velocity), axis=1)
         & jnp.isfinite(p.internal_energy) & jnp.isfinite(p.smoothing_length)
         & jnp.isfinite(d.density) & jnp.isfinite(d.pressure)
-        & jnp.all(jnp.isfinite(d.accel), axis=1) & jnp.isfinite(d.dedt))
-    per_particle = per_particle & jnp.isfinite(d.sound_speed)
+        & jnp.all(jnp.isfinite(d.accel), axis=1) & jnp.isfinite(d.dedt)
+        & jnp.isfinite(d.sound_speed))
     nonfinite = ~jnp.all(per_particle) | ~jnp.isfinite(state.time)
     code = jnp.where(nonfinite, NONFINITE, 0)
     particle = jnp.where(nonfinite, jnp.argmin(per_particle), -1)
@@ -560,7 +560,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         retries = 0
         state, nbrs = new_state, new_nbrs
         stats.chunks += 1
-        if save_frames or float(state.time) >= t_stop:
+        if save_frames:
             frames.append(frame_of(state, observe(state, nbrs, params)))
         if progress is not None:
             progress(state)
