@@ -7,7 +7,7 @@ run (setup + compile + run, in this process; the persistent compilation cache is
 every run pays its own compiling), next to the peer's figure where one was measured on this
 machine (PySPH 1.0b2, serial; see the README). Writes ``benchmarks/results/accuracy.json``
 and prints the table; ``--readme`` also rewrites the accuracy table of the README between
-its markers. Usage::
+its markers. With ``--only``, the other studies keep their rows from the last run's JSON. Usage::
 
     python benchmarks/accuracy.py [--only sod sedov ...] [--quick] [--readme]
 """
@@ -15,6 +15,7 @@ its markers. Usage::
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ import jaxsph
 from jaxsph.metrics import observed_order
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+RESULTS = Path(__file__).resolve().parent / "results"
 
 # (study, scene, fixed options, resolutions, quick resolutions, headline metric, label,
 #  peer figures {n: (value, "who")})
@@ -122,8 +124,14 @@ def main() -> None:
     ap.add_argument("--readme", action="store_true", help="rewrite the README's table")
     args = ap.parse_args()
     rows = []
+    kept = {}  # with --only, the other studies keep their rows from the last full run
+    previous = RESULTS / "accuracy.json"
+    if args.only and previous.exists():
+        for r in json.loads(previous.read_text())["rows"]:
+            kept.setdefault(r["study"], []).append(r)
     for study in STUDIES:
         if args.only and study[0] not in args.only and study[1] not in args.only:
+            rows += kept.get(study[0], [])
             continue
         rows += run_study(study, args.quick)
     cols = [("study", "scene", ""), ("n", "N", ""), ("error", "error", ".3g"),

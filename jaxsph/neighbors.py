@@ -191,8 +191,10 @@ class NeighborSearch:
         grid: the cell grid, or None for the O(n^2) search.
         extra_rows: M, rows that may continue past K (0: none).
         extra_capacity: K2, their further slots.
-        large_capacity: slots of the large-reach set (0: none).
-        large_stencil: s, a large particle's row searches (2 s + 1)^dim cells (0: all).
+        large: the levels of the large-reach set, ``(capacity, s)`` each, s increasing: a
+            level holds the particles whose reach lies between the previous level's s and
+            its own s cell sizes (the first: above one cell, the last: everything above),
+            and its rows search (2 s + 1)^dim cells (s = 0: all particles). Empty: none.
         ghost_capacity: per wall image, rows of near-wall particles (see :mod:`jaxsph.pairs`).
     """
 
@@ -202,9 +204,13 @@ class NeighborSearch:
     grid: CellGrid | None
     extra_rows: int = 0
     extra_capacity: int = 0
-    large_capacity: int = 0
-    large_stencil: int = 0
+    large: tuple[tuple[int, int], ...] = ()
     ghost_capacity: tuple[int, ...] = field(default=())
+
+    @property
+    def large_capacity(self) -> int:
+        """Slots of the large-reach set, over all its levels."""
+        return sum(cap for cap, _ in self.large)
 
     def radius(self, h: Array, margin) -> Array:
         """Each particle's listing reach ``R = support * margin * (1 + skin) * h``."""
@@ -260,14 +266,22 @@ def _grid_positions(grid: CellGrid, position: Array) -> Array:
     return local
 
 
-def _cell_candidates(grid: CellGrid, position: Array, dim: int,
-                     rows: Array | None = None, reach: int = 1) -> tuple[Array, Array]:
-    """``(candidates [R, S * capacity], overflow)``: the particles in the ``S = (2 reach +
-    1)^dim`` cells around each particle of ``rows`` (all particles if None)."""
-    gdim = len(grid.extent)
+def _cell_list(grid: CellGrid, position: Array):
+    """jax-md's cell list of ``position`` on ``grid``."""
     fns = partition.cell_list(np.asarray(grid.extent, np.float64), grid.cell)
     with jax.numpy_rank_promotion("allow"):  # jax-md broadcasts implicitly
-        cl = fns.update(_grid_positions(grid, position), grid.capacity)
+        return fns.update(_grid_positions(grid, position), grid.capacity)
+
+
+def _cell_candidates(grid: CellGrid, position: Array, dim: int,
+                     rows: Array | None = None, reach: int = 1,
+                     cl=None) -> tuple[Array, Array]:
+    """``(candidates [R, S * capacity], overflow)``: the particles in the ``S = (2 reach +
+    1)^dim`` cells around each particle of ``rows`` (all particles if None); ``cl``: the
+    cell list, if already made."""
+    gdim = len(grid.extent)
+    if cl is None:
+        cl = _cell_list(grid, position)
     cells = jnp.asarray(grid.cells, jnp.int32)
     # Shifts over the physical axes only (the 1-D line's second grid axis stays at 0).
     ranges = [np.arange(-reach, reach + 1)] * dim + [np.zeros(1, int)] * (gdim - dim)
@@ -297,22 +311,37 @@ def _select(search: NeighborSearch, position: Array, reach: Array, rows: Array,
 
 def _ranked(rows: Array, ok: Array, cand: Array):
     """Entries ``(row, column, rank in the row, valid)`` of a block of candidates."""
-    rank = jnp.cumsum(ok, axis=1) - 1
+    rank = jnp.cumsum(ok, axis=1, dtype=jnp.int32) - 1
     return (jnp.broadcast_to(rows[:, None], ok.shape).reshape(-1), cand.reshape(-1),
             rank.reshape(-1), ok.reshape(-1))
 
 
-def _transposed(large: Array, ok: Array, cand: Array, offset: Array, n: int):
-    """Entries giving each (small) candidate ``a`` of a large row ``b`` the pair (a, b).
+def _kth(running: Array, cand: Array, start: int, width: int, n: int) -> Array:
+    """``[R, width]``: each row's valid candidates of ranks ``start .. start + width - 1``
+    (``n`` past the row's count), given the running count of valid ones along the row."""
+    q = jnp.arange(start + 1, start + width + 1, dtype=running.dtype)
+    at = jax.vmap(lambda row: jnp.searchsorted(row, q, side="left"))(running)
+    C = cand.shape[1]
+    got = jnp.take_along_axis(cand, jnp.minimum(at, C - 1), axis=1)
+    return jnp.where(at < C, got, n).astype(jnp.int32)
 
-    Ranked after the row's own ``offset`` pairs, in the order of a stable sort by ``a``.
+
+def _transposed(large: Array, ok: Array, cand: Array, offset: Array, n: int):
+    """Entries giving each candidate ``a`` of a large row ``b`` the pair (a, b).
+
+    Ranked after the row's own ``offset`` pairs, in the order of a sort by ``a`` (one sort
+    of packed ``a T + t`` keys: on the CPU much faster than a stable argsort).
     """
     a = jnp.where(ok, cand, n).reshape(-1)
     b = jnp.broadcast_to(large[:, None], ok.shape).reshape(-1)
-    order = jnp.argsort(a, stable=True)
-    sa = a[order]
-    first = jnp.searchsorted(sa, sa, side="left")
-    rank = jnp.zeros_like(a).at[order].set(jnp.arange(a.shape[0], dtype=a.dtype) - first)
+    T = a.shape[0]
+    key = jnp.sort(a.astype(jnp.int64) * T + jnp.arange(T, dtype=jnp.int64))
+    order = (key % T).astype(jnp.int32)
+    sa = (key // T).astype(jnp.int32)
+    pos = jnp.arange(T, dtype=jnp.int32)
+    start = jnp.concatenate([jnp.ones(1, bool), sa[1:] != sa[:-1]])
+    first = jax.lax.cummax(jnp.where(start, pos, 0))
+    rank = jnp.zeros_like(a).at[order].set(pos - first)
     valid = a < n
     ac = jnp.minimum(a, n - 1)
     count = jnp.zeros(n, jnp.int32).at[ac].add(valid.astype(jnp.int32))
@@ -324,8 +353,8 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin, sizes: boo
     ``counts`` (pairs per row), ``n_large`` and the overflow ``bits``.
 
     Small rows take the particles of their 3^dim cells (large ones excluded); each large
-    particle's row takes those of the ``(2 s + 1)^dim`` cells around it (``s`` =
-    ``search.large_stencil``; every particle if 0), and its small neighbours get it back by
+    particle's row takes those of the ``(2 s + 1)^dim`` cells around it (``s`` of its level
+    in ``search.large``; every particle if 0), and its small neighbours get it back by
     transposition, so the list stays symmetric. ``sizes=False``: only ``counts``,
     ``n_large`` and ``bits`` (for sizing on the host).
     """
@@ -340,74 +369,115 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin, sizes: boo
     if grid is None:
         cand = jnp.broadcast_to(rows[None, :], (n, n))
         ok = _select(search, position, reach, rows, cand)
-        counts = jnp.sum(ok, axis=1).astype(jnp.int32)
-        entries.append(_ranked(rows, ok, cand))
+        counts = jnp.sum(ok, axis=1, dtype=jnp.int32)
+        small_rows = (ok, cand)
     else:
-        cand, cell_overflow = _cell_candidates(grid, position, dim)
+        cl = _cell_list(grid, position)
+        cand, cell_overflow = _cell_candidates(grid, position, dim, cl=cl)
         bits = bits | jnp.where(cell_overflow, CELLS_FULL, 0)
-        L = search.large_capacity
-        if L:
-            is_large = reach > grid.cell_size
+        levels = search.large
+        if levels:
+            cs = grid.cell_size
+            is_large = reach > cs
             n_large = jnp.sum(is_large).astype(jnp.int32)
-            large = jnp.nonzero(is_large, size=L, fill_value=n)[0].astype(jnp.int32)
-            bits = bits | jnp.where(n_large > L, LARGE_FULL, 0)
             flag = jnp.concatenate([is_large, jnp.zeros(1, bool)])
             cand = jnp.where(flag[cand], n, cand)  # large ones come by transposition
+        else:  # a reach past the cells would miss pairs: the host adds a large set
+            bits = bits | jnp.where(jnp.any(reach > grid.cell_size), LARGE_FULL, 0)
         ok = _select(search, position, reach, rows, cand)
-        if L:
+        if levels:
             ok = ok & ~is_large[:, None]
-        counts = jnp.sum(ok, axis=1).astype(jnp.int32)
-        entries.append(_ranked(rows, ok, cand))
-        if L:
-            s = search.large_stencil
-            if s:
-                lcand, _ = _cell_candidates(grid, position, dim, large, s)
-                too_far = jnp.any((large < n) & (reach[jnp.minimum(large, n - 1)]
-                                                 > s * grid.cell_size))
-                bits = bits | jnp.where(too_far, LARGE_FULL, 0)
-            else:
-                lcand = jnp.broadcast_to(rows[None, :], (L, n))
-            lok = _select(search, position, reach, large, lcand)
-            lcount = jnp.sum(lok, axis=1).astype(jnp.int32)
+        counts = jnp.sum(ok, axis=1, dtype=jnp.int32)
+        small_rows = (ok, cand)
+        if levels:
+            # Level of every particle (0: small, j + 1: level j; padding: past all). A row
+            # of level j lists its candidates of levels <= j + 1 directly and gives the pair
+            # to those of lower levels by transposition (a lower level's stencil may not
+            # reach it).
+            width = K + K2
+            members, lo = [], cs
+            lev = jnp.zeros(n + 1, jnp.int32).at[n].set(len(levels) + 1)
+            for j, (_, s) in enumerate(levels):
+                hi = s * cs
+                last = j == len(levels) - 1 or not s
+                member = (reach > lo) if last else (reach > lo) & (reach <= hi)
+                members.append(member)
+                lev = lev.at[:n].set(jnp.where(member, j + 1, lev[:n]))
+                if last:
+                    break
+                lo = hi
+            larges, lcands, lcounts, lrank = [], [], [], []
+            tcount = jnp.zeros(n + 1, jnp.int32)
+            for j, ((cap, s), member) in enumerate(zip(levels, members, strict=True)):
+                bits = bits | jnp.where(jnp.sum(member) > cap, LARGE_FULL, 0)
+                large = jnp.nonzero(member, size=cap, fill_value=n)[0].astype(jnp.int32)
+                if s:
+                    lcand, _ = _cell_candidates(grid, position, dim, large, s, cl=cl)
+                    if j == len(members) - 1:
+                        too_far = jnp.any((large < n) & (reach[jnp.minimum(large, n - 1)]
+                                                         > s * cs))
+                        bits = bits | jnp.where(too_far, LARGE_FULL, 0)
+                else:
+                    lcand = jnp.broadcast_to(rows[None, :], (cap, n))
+                lok = _select(search, position, reach, large, lcand) & (lev[lcand] <= j + 1)
+                lcounts.append(jnp.sum(lok, axis=1, dtype=jnp.int32))
+                larges.append(large)
+                lrank.append(jnp.full(cap, j + 1, jnp.int32))
+                if sizes:
+                    # Compact each large row to its first K + K2 pairs (a longer row sets
+                    # SLOTS_FULL below anyway), so that the sort of the transposition sees
+                    # L (K + K2) entries rather than L times every candidate.
+                    lcands.append(_kth(jnp.cumsum(lok, axis=1, dtype=jnp.int32), lcand, 0,
+                                       width, n))
+                else:  # only the counts: no sort needed
+                    lower = lok & (lev[lcand] < j + 1)
+                    tcount = tcount.at[jnp.where(lower, lcand, n)].add(1)
+            large = jnp.concatenate(larges)
+            # A large row's transposed pairs come after its own (and add to its count).
+            counts = counts.at[large].set(jnp.concatenate(lcounts), mode="drop")
             if sizes:
-                # Compact each large row to its first K + K2 pairs (a longer row sets
-                # SLOTS_FULL below anyway), so that the sort of the transposition sees
-                # L (K + K2) entries rather than L times every candidate.
-                width = K + K2
-                rank = jnp.cumsum(lok, axis=1) - 1
-                col = jnp.where(lok & (rank < width), rank, width)
-                lcand = jnp.full((L, width + 1), n, jnp.int32).at[
-                    jnp.arange(L)[:, None], col].set(lcand.astype(jnp.int32))[:, :width]
+                lcand = jnp.concatenate(lcands)
                 lok = lcand < n
-                small = lok & ~flag[lcand]
-                trans, tcount = _transposed(large, small, lcand, counts, n)
+                lower = lok & (lev[lcand] < jnp.concatenate(lrank)[:, None])
+                trans, tc = _transposed(large, lower, lcand, counts, n)
                 entries.append(trans)
                 entries.append(_ranked(large, lok, lcand))
-            else:  # only the counts: no sort needed
-                small = lok & ~flag[lcand]
-                tcount = jnp.zeros(n + 1, jnp.int32).at[jnp.where(small, lcand, n)].add(1)[:n]
-            counts = counts + tcount
-            counts = counts.at[large].set(lcount, mode="drop")
+                counts = counts + tc
+            else:
+                counts = counts + tcount[:n]
     bits = bits | jnp.where(jnp.max(counts) > K + K2, SLOTS_FULL, 0)
     out = {"counts": counts, "n_large": n_large}
     if not sizes:
         out["bits"] = bits
         return out
-    er, ec, ek, ev = (jnp.concatenate(x) for x in zip(*entries, strict=True))
-    er = jnp.minimum(er, n - 1)
-    idx = jnp.full((n, K + 1), n, jnp.int32)
-    idx = idx.at[er, jnp.where(ev & (ek < K), ek, K)].set(ec.astype(jnp.int32))[:, :K]
+    # Small rows: their own pairs come first in each row, in candidate order, read off the
+    # running count of each row (a gather: much cheaper here than scattering every
+    # candidate). Large rows and transposed pairs are few: they are scattered on top.
+    ok, cand = small_rows
+    running = jnp.cumsum(ok, axis=1, dtype=jnp.int32)
+    idx = _kth(running, cand, 0, K, n)
     long_rows = counts > K
     bits = bits | jnp.where(jnp.sum(long_rows) > M, EXTRA_FULL, 0)
+    if entries:
+        er, ec, ek, ev = (jnp.concatenate(x) for x in zip(*entries, strict=True))
+        er = jnp.minimum(er, n - 1)
+        idx = jnp.concatenate([idx, jnp.full((n, 1), n, jnp.int32)], axis=1)
+        idx = idx.at[er, jnp.where(ev & (ek < K), ek, K)].set(ec.astype(jnp.int32))[:, :K]
     if M:
         extra_rows = jnp.nonzero(long_rows, size=M, fill_value=n)[0].astype(jnp.int32)
-        where = jnp.full(n + 1, M, jnp.int32).at[extra_rows].set(
-            jnp.arange(M, dtype=jnp.int32), mode="drop")
-        slot = ek - K
-        keep = ev & (slot >= 0) & (slot < K2) & (where[er] < M)
-        extra_idx = jnp.full((M + 1, K2 + 1), n, jnp.int32)
-        extra_idx = extra_idx.at[jnp.where(keep, where[er], M), jnp.where(keep, slot, K2)].set(
-            ec.astype(jnp.int32))[:M, :K2]
+        rows_c = jnp.minimum(extra_rows, n - 1)
+        extra_idx = _kth(running[rows_c], cand[rows_c], K, K2, n)
+        extra_idx = jnp.where((extra_rows < n)[:, None], extra_idx, n)
+        if entries:
+            where = jnp.full(n + 1, M, jnp.int32).at[extra_rows].set(
+                jnp.arange(M, dtype=jnp.int32), mode="drop")
+            slot = ek - K
+            keep = ev & (slot >= 0) & (slot < K2) & (where[er] < M)
+            extra_idx = jnp.concatenate([extra_idx, jnp.full((M, 1), n, jnp.int32)], axis=1)
+            extra_idx = jnp.concatenate([extra_idx, jnp.full((1, K2 + 1), n, jnp.int32)])
+            extra_idx = extra_idx.at[jnp.where(keep, where[er], M),
+                                     jnp.where(keep, slot, K2)].set(
+                ec.astype(jnp.int32))[:M, :K2]
     else:
         extra_rows = jnp.zeros((0,), jnp.int32)
         extra_idx = jnp.zeros((0, 0), jnp.int32)
@@ -463,14 +533,59 @@ def _grid_for(physics: Physics, pos: np.ndarray, cell: float, capacity_multiplie
                     cells=tuple(cells), capacity=cap)
 
 
+_STENCILS = (2, 4, 8, 16, 32, 64)  # the levels' stencils, in cell sizes
+
+
+def _large_levels(physics: Physics, grid: CellGrid, reaches: list, n: int,
+                  previous: tuple = (), headroom: float = 1.5, minimum: float = 16.0,
+                  force: bool = False) -> tuple[tuple[int, int], ...]:
+    """``((need, s), ...)``: the levels of the large set for ``reaches`` (one per state).
+
+    Level stencils double from 2 cells until one reaches ``headroom`` times the largest
+    reach (or the previous levels' largest stencil, so that lists do not shrink back and
+    forth); a stencil that would wrap onto the grid or test more candidates than there are
+    particles becomes "all" (0) and is the last level. ``need`` is the most particles a
+    level holds over the states, doubled (a hot region keeps growing), at least
+    ``minimum`` so that particles can move up a level without a re-allocation. With
+    ``force`` there is a large set even if no reach exceeds a cell yet (one did, a step on).
+    """
+    dim = physics.dim
+    cs = grid.cell_size
+    cells = [np.asarray(r) / cs for r in reaches]
+    top = max(float(c.max()) for c in cells)
+    if top <= 1.0 and not (previous or force):
+        return ()
+    goal = max(headroom * top, max((s for _, s in previous), default=0))
+    levels, lo = [], 1.0
+    for s in _STENCILS:
+        fits = 2 * s + 1 <= min(grid.cells[:dim]) and (2 * s + 1) ** dim * grid.capacity < n
+        last = not fits or s >= goal
+        count = max(int(np.sum((c > lo) & ((c <= s) | last))) for c in cells)
+        levels.append((max(2.0 * count, minimum), s if fits else 0))
+        if last:
+            break
+        lo = s
+    return tuple(levels)
+
+
+def _large_cost(levels, grid: CellGrid, n: int, dim: int) -> float:
+    """Candidates the large rows test, per particle."""
+    return sum(cap * (n if s == 0 else (2 * s + 1) ** dim * grid.capacity)
+               for cap, s in levels) / n
+
+
 def _grid_cost(physics: Physics, pos: np.ndarray, reach: np.ndarray, cell: float,
                capacity_multiplier: float):
-    """``(cost, grid, large)``: candidates tested per particle with cells of ``cell``."""
+    """``(cost, grid, large)``: candidates tested per particle with cells of ``cell``
+    (small rows' 3^dim cells, plus the large rows' stencils), the grid and the number of
+    large-reach particles."""
     grid = _grid_for(physics, pos, cell, capacity_multiplier)
     if grid is None:
         return math.inf, None, 0
+    n = pos.shape[0]
     large = int(np.sum(reach > grid.cell_size))
-    return 3**physics.dim * grid.capacity + 2 * large, grid, large
+    levels = _large_levels(physics, grid, [reach], n)
+    return 3**physics.dim * grid.capacity + _large_cost(levels, grid, n, physics.dim), grid, large
 
 
 def _choose_grid(physics: Physics, pos: np.ndarray, reach: np.ndarray,
@@ -484,7 +599,66 @@ def _choose_grid(physics: Physics, pos: np.ndarray, reach: np.ndarray,
     return best
 
 
-_build_jit = jax.jit(_build, static_argnums=(0, 4))
+def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
+    """Host: ``(a, b)``, every ordered pair with ``r_ab < max(R_a, R_b)``, a != b, sorted by
+    a then b (a k-d tree, periodic where the box is)."""
+    from scipy.spatial import cKDTree
+
+    n, dim = pos.shape
+    x = np.array(pos, np.float64)
+    reach = np.asarray(reach, np.float64)
+    side, per = [], []
+    for k in range(dim):
+        if physics.boundary[k][0] == "periodic":
+            L = float(physics.box[k])
+            x[:, k] = np.mod(x[:, k], L)
+            x[:, k] = np.where(x[:, k] >= L, 0.0, x[:, k])
+            side.append(L)
+            per.append(True)
+        else:  # no wrap: a box wider than the particles' span plus the reach
+            x[:, k] -= x[:, k].min()
+            side.append(float(x[:, k].max()) + 2.0 * float(reach.max()) + 1.0)
+            per.append(False)
+    tree = cKDTree(x, boxsize=side)
+    balls = tree.query_ball_point(x, r=reach, return_sorted=False)
+    lens = np.fromiter((len(b) for b in balls), np.int64, n)
+    a = np.repeat(np.arange(n), lens)
+    b = np.fromiter((j for row in balls for j in row), np.int64, int(lens.sum()))
+    a, b = np.concatenate([a, b]), np.concatenate([b, a])
+    key = np.unique(a[a != b] * n + b[a != b])
+    a, b = key // n, key % n
+    d = np.asarray(pos, np.float64)[a] - np.asarray(pos, np.float64)[b]
+    for k in range(dim):  # the minimum image, as the compiled displacement takes it
+        if per[k]:
+            L = side[k]
+            d[:, k] = np.mod(d[:, k] + 0.5 * L, L) - 0.5 * L
+    lim = np.maximum(reach[a], reach[b])
+    inside = np.sum(d * d, axis=1) < lim * lim
+    return a[inside], b[inside]
+
+
+def _host_list(search: NeighborSearch, a: np.ndarray, b: np.ndarray, n: int):
+    """Host: ``(idx, extra_rows, extra_idx, counts)`` of the pairs ``(a, b)`` (sorted by a)
+    in the layout of ``search``."""
+    K, M, K2 = search.capacity, search.extra_rows, search.extra_capacity
+    counts = np.bincount(a, minlength=n).astype(np.int32)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(a.size) - start[a]
+    idx = np.full((n, K), n, np.int32)
+    first = rank < K
+    idx[a[first], rank[first]] = b[first]
+    extra_rows = np.full(M, n, np.int32)
+    extra_idx = np.full((M, K2 if M else 0), n, np.int32)
+    if M:
+        long_rows = np.nonzero(counts > K)[0][:M]
+        extra_rows[:long_rows.size] = long_rows
+        where = np.full(n, M, np.int64)
+        where[long_rows] = np.arange(long_rows.size)
+        more = (rank >= K) & (rank < K + K2) & (where[a] < M)
+        extra_idx[where[a[more]], rank[more] - K] = b[more]
+    return idx, extra_rows, extra_idx, counts
+
+
 
 
 def _layout(counts: np.ndarray, mult: float) -> tuple[int, int, int]:
@@ -551,19 +725,21 @@ def allocate(physics: Physics, position: Array, h: Array,
                              f"particles or smaller h")
     keep = previous is not None
 
-    def settle(need: float, old: int, bit: int, factor: float = 3.0) -> int:
-        """A capacity for ``need``: a full buffer at least triples (a flow that filled it is
-        likely to keep filling it, as a blast's hot region grows with its area, and every
-        new size costs a compilation), one that grows without filling gets half again its
-        need; any other keeps its old size unless the need fell below half of it
+    def settle(need: float, old: int, bit: int, factor: float = 3.0,
+               ahead: float = 1.5) -> int:
+        """A capacity for ``need``: a full buffer grows by ``factor`` (a flow that filled it
+        is likely to keep filling it, as a blast's hot region grows with its area, and every
+        new size costs a compilation; cells, whose every slot is searched at each build,
+        double, the other buffers triple), one that grows without filling gets
+        half again its need; any other keeps its old size unless the need fell below half of it
         (hysteresis, so that small swings do not recompile)."""
         if not keep:
             return round_capacity(need)
         if grow & bit:
             return round_capacity(max(need * 1.5, factor * old))
-        if 0.5 * old < need <= old:
-            return int(old)
-        return round_capacity(need * 1.5 if need > old else need)
+        if 0.5 * old < need <= old or (grow and need <= old):
+            return int(old)  # nothing shrinks while recovering from an overflow
+        return round_capacity(need * ahead if need > old else need)
 
     mult = settings.capacity_multiplier
     grid, large = None, 0
@@ -583,51 +759,47 @@ def allocate(physics: Physics, position: Array, h: Array,
             grids = [_grid_for(physics, p, cell, mult) for p, _ in states]
             cap = max(g.capacity for g in grids)
             if keep and previous.grid is not None and previous.grid.cell == cell:
-                cap = settle(cap, previous.grid.capacity, CELLS_FULL)
+                cap = settle(cap, previous.grid.capacity, CELLS_FULL, 2.0)
             grid = replace(grids[0], capacity=cap)
             large = max(int(np.sum(r > grid.cell_size)) for r in reaches)
         if grid is None and settings.method == "cell":
             raise ValueError(f"a cell list needs at least 3 cells per side: box "
                              f"{tuple(physics.box)} vs reach {r_max:.4g}")
-    large_cap, stencil = 0, 0
-    if grid is not None and large > 0:
+    levels: tuple = ()
+    full = bool(grow & LARGE_FULL)
+    if grid is not None and (large > 0 or full):
         # Large rows cost little (a stencil of cells each): be generous, since a filling
         # large set keeps filling (a blast's centre, a free surface).
-        need = max(large * 2.0, 16, n / 32)
-        large_cap = min(settle(need, previous.large_capacity if keep else 0, LARGE_FULL), n)
-        far = max(float(r.max()) for r in reaches) * 1.5 / grid.cell_size
-        stencil = max(int(math.ceil(far)), previous.large_stencil if keep else 0)
-        if (2 * stencil + 1 > min(grid.cells[:dim])
-                or (2 * stencil + 1) ** dim * grid.capacity >= n):
-            stencil = 0  # the stencil would wrap onto itself or cost more than all: test all
+        prev = dict((st, cap) for cap, st in previous.large) if keep else {}
+        plan = _large_levels(physics, grid, reaches, n, previous.large if keep else (),
+                             headroom=3.0 if full else 1.5, force=full)
+        levels = tuple((min(settle(need if j else max(need, n / 32), prev.get(st, 0),
+                                   LARGE_FULL), n), st)
+                       for j, (need, st) in enumerate(plan))
     search = NeighborSearch(physics=physics, settings=settings, capacity=1, grid=grid,
-                            large_capacity=large_cap, large_stencil=stencil)
-    counts = []
-    for p, q in states:
-        while True:  # the host's occupancy count can miss a boundary case: grow and retry
-            out = _build_jit(search, jnp.asarray(p, physics.dtype),
-                             jnp.asarray(q, physics.dtype), margin, False)
-            bits = int(out["bits"]) & (CELLS_FULL | LARGE_FULL)
-            if not bits:
-                break
-            grid = replace(grid, capacity=round_capacity(grid.capacity + 1))
-            if bits & LARGE_FULL:
-                large_cap = min(round_capacity(large_cap + 1), n)
-                if 2 * (stencil + 1) + 1 <= min(grid.cells[:dim]) and stencil:
-                    stencil += 1
-                else:
-                    stencil = 0
-            search = replace(search, grid=grid, large_capacity=large_cap,
-                             large_stencil=stencil)
-        counts.append(np.asarray(out["counts"]))
-    need = np.maximum.reduce(counts)
+                            large=levels)
+    # Sizing and the first list are computed on the host (a k-d tree): no program to
+    # compile for each new size. The compiled build (in every step) agrees pair for pair.
+    pairs = [_host_pairs(physics, p, r) for (p, _), r in zip(states, reaches, strict=True)]
+    need = np.maximum.reduce([np.bincount(a, minlength=n) for a, _ in pairs])
     K, M, K2 = _layout(need, mult)
     if keep:
-        K = settle(K, previous.capacity, 0 if previous.extra_rows else SLOTS_FULL)
+        # K keeps its size unless the typical row changed; long rows go to the extra
+        # block, which is made generous when rows overflowed without one (the rows that
+        # did are a step past the state seen here).
+        # A large set appearing makes long rows (its own, and its neighbours'): as if full.
+        slots_full = bool(grow & SLOTS_FULL) or (bool(levels) and not previous.large)
+        # Where the typical row is nearly full (a compression as a whole), K itself grows.
+        crowded = bool(grow & SLOTS_FULL) and np.mean(need >= 0.9 * previous.capacity) > 0.25
+        K = settle(K, previous.capacity, SLOTS_FULL if crowded else 0, ahead=1.0)
         long_rows = int(np.sum(need * mult > K))
-        if long_rows or previous.extra_rows:
-            M = settle(long_rows * mult + 4, previous.extra_rows, EXTRA_FULL)
-            K2 = settle(max(float(need.max()) * mult - K, 1), previous.extra_capacity,
+        if long_rows or previous.extra_rows or slots_full:
+            rows_need = long_rows * mult + 4
+            if slots_full and not previous.extra_rows:
+                rows_need = max(rows_need, n / 16)
+            M = settle(rows_need, previous.extra_rows, EXTRA_FULL)
+            K2 = settle(max(float(need.max()) * mult - K, K, 1) if slots_full else
+                        max(float(need.max()) * mult - K, 1), previous.extra_capacity,
                         SLOTS_FULL)
         else:
             M, K2 = 0, 0
@@ -635,21 +807,23 @@ def allocate(physics: Physics, position: Array, h: Array,
     M = min(M, n)
     search = replace(search, capacity=K, extra_rows=M, extra_capacity=K2 if M else 0)
     pos_j, h_j = jnp.asarray(position), jnp.asarray(h)
-    out = _build_jit(search, pos_j, h_j, margin, True)
-    nbrs = NeighborList(idx=out["idx"], extra_rows=out["extra_rows"],
-                        extra_idx=out["extra_idx"], counts=out["counts"],
-                        n_large=out["n_large"], position=pos_j, h=h_j,
+    lists = [_host_list(search, a, b, n) for a, b in pairs]
+    idx, extra_rows, extra_idx, counts = lists[0]
+    n_large = int(np.sum(reaches[0] > grid.cell_size)) if grid is not None else 0
+    nbrs = NeighborList(idx=jnp.asarray(idx), extra_rows=jnp.asarray(extra_rows),
+                        extra_idx=jnp.asarray(extra_idx), counts=jnp.asarray(counts),
+                        n_large=jnp.asarray(n_large, jnp.int32), position=pos_j, h=h_j,
                         margin=jnp.full(n, margin, pos_j.dtype),
                         base_margin=jnp.asarray(margin, pos_j.dtype), h_last=h_j,
                         overflow=jnp.asarray(0, jnp.int32), builds=jnp.asarray(1, jnp.int32))
     ghosts = count_ghost_rows(search, nbrs)
     if ghosts:
-        for p, q in states[1:]:  # the other states' near-wall rows, on lists of their own
-            o = _build_jit(search, jnp.asarray(p), jnp.asarray(q), margin, True)
+        for (p, q), (i2, r2, x2, _) in zip(states[1:], lists[1:], strict=True):
+            # the other states' near-wall rows, on lists of their own
             other = eqx.tree_at(lambda nb: (nb.idx, nb.extra_rows, nb.extra_idx, nb.position,
                                             nb.h), nbrs,
-                                (o["idx"], o["extra_rows"], o["extra_idx"], jnp.asarray(p),
-                                 jnp.asarray(q)))
+                                (jnp.asarray(i2), jnp.asarray(r2), jnp.asarray(x2),
+                                 jnp.asarray(p), jnp.asarray(q)))
             ghosts = [max(a, b) for a, b in zip(ghosts, count_ghost_rows(search, other),
                                                  strict=True)]
         prev = previous.ghost_capacity if keep else (0,) * len(ghosts)

@@ -39,21 +39,25 @@ CASES = [  # dim, method, boundary, h spread (max/min)
     (1, "brute", "periodic", 1.0), (1, "cell", "periodic", 4.0), (2, "brute", "periodic", 3.0),
     (2, "cell", "periodic", 1.0), (2, "cell", "periodic", 6.0), (2, "cell", "open", 4.0),
     (2, "cell", (("wall", "wall"), "periodic"), 3.0), (3, "cell", "periodic", 1.0),
-    (3, "cell", "periodic", 3.0),
-]
+    (3, "cell", "periodic", 3.0), (2, "cell", "periodic", -6.0), (1, "cell", "periodic", -12.0),
+]  # a negative spread: the large h spread over [1, |spread|] (several levels of large rows)
 
 
 @pytest.mark.parametrize("dim,method,boundary,spread", CASES)
 def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
     """The list holds exactly the pairs within max(R_a, R_b), and after moves every pair
     inside a support, for uniform and widely varying h (large-h particles handled apart)."""
-    rng = np.random.default_rng(dim + int(10 * spread))
+    rng = np.random.default_rng(dim + int(10 * abs(spread)))
     box = np.array([1.0, 0.8, 0.9][:dim]) * (3.0 if dim == 1 else 1.0)
     n = {1: 600, 2: 900, 3: 1200}[dim]
     pos = rng.uniform(0, 1, (n, dim)) * box
     base = {1: 0.006, 2: 0.02, 3: 0.04}[dim]
     h = base * rng.uniform(1.0, 1.3, n)
-    h[rng.uniform(0, 1, n) < 0.03] *= spread  # a few particles with large h
+    few = rng.uniform(0, 1, n) < 0.03
+    if spread > 0:
+        h[few] *= spread  # a few particles with large h
+    else:
+        h[few] *= np.abs(spread) ** rng.uniform(0, 1, few.sum())
     physics = Physics(dim=dim, box=tuple(box), boundary=boundary)
     periodic = [b[0] == "periodic" for b in physics.boundary]
     search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h),
@@ -61,12 +65,18 @@ def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
     assert (search.grid is None) == (method == "brute")
     if method == "cell" and spread >= 3.0 and dim > 1:
         assert search.large_capacity > 0  # the large-reach path is exercised
+    if spread < 0:
+        assert len(search.large) >= 2  # large rows in several levels
     assert int(nbrs.overflow) == 0
     R = REACH * h
     lim = np.maximum(R[:, None], R[None, :])
     listed = _list_pairs(nbrs)
     assert listed == _brute_pairs(pos, lim, box, periodic)
     assert all((b, a) in listed for a, b in listed)  # symmetric
+    # The compiled build (every step's) lists the same pairs as the host's allocation.
+    built = jax.jit(search.build)(jnp.asarray(pos), jnp.asarray(h), nbrs)
+    assert int(built.overflow) == 0
+    assert _list_pairs(built) == listed
     support = 2.0 * np.maximum(h[:, None], h[None, :])
     update = jax.jit(search.update)
     for scale in (0.2 * 0.1 * REACH * h.min(), 3.0 * base):

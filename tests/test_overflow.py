@@ -36,7 +36,7 @@ def test_forced_overflow_is_recovered_and_matches_a_large_list():
     assert any(0 < s < final_step for s in overflow_steps)  # at least one mid-run
     _, _, first = jaxsph.prepare(p, params, physics,
                                  jaxsph.NeighborSettings(capacity_multiplier=1.0))
-    assert tight.stats.neighbor_capacity > first.idx.shape[1]  # the list grew
+    assert tight.stats.list_info["slots"] > first.idx.shape[1]  # the list grew
     assert int(tight.final.step) == int(roomy.final.step)
     a, b = tight.final.particles, roomy.final.particles
     for field in ("position", "velocity", "internal_energy", "smoothing_length"):
