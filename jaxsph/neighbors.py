@@ -20,9 +20,16 @@ support is listed (the triangle inequality on the two half-skins). A step whose 
 
 Candidates come from jax-md's cell list with cells sized for the typical reach; the few
 particles whose reach exceeds a cell ("large", e.g. the hot centre of a blast) are handled
-apart: every small particle also tests the large ones, and each large particle tests all
-particles. The cell size is chosen on the host by a cost model (candidates tested per
-particle) from quantiles of the reach.
+apart, in levels: a level holds the reaches up to s cells (s = 2, 4, 8, ...) and its rows
+search the (2 s + 1)^dim cells around them (or every particle, where that is cheaper); a
+large row lists its neighbours of its own and lower levels, and gives each lower one the
+pair back by transposition, so the list stays symmetric. The cell size is chosen on the host
+by a cost model (candidates tested per particle, large rows included) from quantiles of the
+reach.
+
+Allocation (sizing, and the first list) runs on the host with a k-d tree
+(``scipy.spatial.cKDTree``), so a new size costs no compilation of its own; the compiled
+build, which runs inside the steps, lists the same pairs.
 
 Layout: two dense blocks, so that the slots follow the typical row rather than the
 fullest one. ``idx [n, K]`` holds every row's first K pairs; the few rows with more (beside a
@@ -533,20 +540,17 @@ def _grid_for(physics: Physics, pos: np.ndarray, cell: float, capacity_multiplie
                     cells=tuple(cells), capacity=cap)
 
 
-_STENCILS = (2, 4, 8, 16, 32, 64)  # the levels' stencils, in cell sizes
-
-
 def _large_levels(physics: Physics, grid: CellGrid, reaches: list, n: int,
                   previous: tuple = (), headroom: float = 1.5, minimum: float = 16.0,
                   force: bool = False) -> tuple[tuple[int, int], ...]:
     """``((need, s), ...)``: the levels of the large set for ``reaches`` (one per state).
 
-    Level stencils double from 2 cells until one reaches ``headroom`` times the largest
-    reach (or the previous levels' largest stencil, so that lists do not shrink back and
-    forth); a stencil that would wrap onto the grid or test more candidates than there are
-    particles becomes "all" (0) and is the last level. ``need`` is the most particles a
-    level holds over the states, doubled (a hot region keeps growing), at least
-    ``minimum`` so that particles can move up a level without a re-allocation. With
+    At most two: reaches up to 2 cells (stencil 2), and the rest, whose stencil is
+    ``headroom`` times the largest reach (never below the previous largest stencil, so that
+    lists do not shrink back and forth); a stencil that would wrap onto the grid or test
+    more candidates than there are particles becomes "all" (0). ``need`` is twice the most
+    particles a level holds over the states, counting (above the first level) those within a
+    quarter of its lower bound, which are about to move up; at least ``minimum``. With
     ``force`` there is a large set even if no reach exceeds a cell yet (one did, a step on).
     """
     dim = physics.dim
@@ -556,11 +560,13 @@ def _large_levels(physics: Physics, grid: CellGrid, reaches: list, n: int,
     if top <= 1.0 and not (previous or force):
         return ()
     goal = max(headroom * top, max((s for _, s in previous), default=0))
+    plan = [2] if goal <= 2 else [2, int(math.ceil(goal))]
     levels, lo = [], 1.0
-    for s in _STENCILS:
+    for j, s in enumerate(plan):
         fits = 2 * s + 1 <= min(grid.cells[:dim]) and (2 * s + 1) ** dim * grid.capacity < n
-        last = not fits or s >= goal
-        count = max(int(np.sum((c > lo) & ((c <= s) | last))) for c in cells)
+        last = j == len(plan) - 1 or not fits
+        floor = lo / 1.25 if j else lo  # (the first level's floor is the cell itself)
+        count = max(int(np.sum((c > floor) & ((c <= s) | last))) for c in cells)
         levels.append((max(2.0 * count, minimum), s if fits else 0))
         if last:
             break
@@ -568,9 +574,16 @@ def _large_levels(physics: Physics, grid: CellGrid, reaches: list, n: int,
     return tuple(levels)
 
 
+# A level's fixed cost, in candidate tests: its own compiled code, and the re-allocations
+# as its population changes. Measured: Sod 720 (1440 particles, 1-D) took 10 s with cells at
+# the largest reach and 20-30 s with levels, whose candidates were fewer; a 2-D blast at
+# 10^4 particles gains from them.
+_LEVEL_OVERHEAD = 2e5
+
+
 def _large_cost(levels, grid: CellGrid, n: int, dim: int) -> float:
-    """Candidates the large rows test, per particle."""
-    return sum(cap * (n if s == 0 else (2 * s + 1) ** dim * grid.capacity)
+    """Candidates the large rows test, per particle (with each level's fixed cost)."""
+    return sum(cap * (n if s == 0 else (2 * s + 1) ** dim * grid.capacity) + _LEVEL_OVERHEAD
                for cap, s in levels) / n
 
 

@@ -65,7 +65,7 @@ def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
     assert (search.grid is None) == (method == "brute")
     if method == "cell" and spread >= 3.0 and dim > 1:
         assert search.large_capacity > 0  # the large-reach path is exercised
-    if spread < 0:
+    if spread < 0 and dim > 1:
         assert len(search.large) >= 2  # large rows in several levels
     assert int(nbrs.overflow) == 0
     R = REACH * h

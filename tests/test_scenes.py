@@ -47,10 +47,11 @@ def test_sound_wave_1d_converges_at_second_order():
 def test_sound_wave_travels_in_2d_and_3d(dim):
     """The plane wave crosses the periodic box once and returns: its velocity error is a
     small fraction of the amplitude (a wave that stood still or reversed would be off by
-    about 100 % of it), and nothing moves across the wave."""
-    res = jaxsph.run("sound_wave", dim=dim, n=32)
+    about 100 % of it; with M4 the error levels off near 9 % in 2-D), and nothing moves
+    across the wave."""
+    res = jaxsph.run("sound_wave", dim=dim, n=32)  # M6 by default in 2-D/3-D
     rel = res.summary["metrics"]["l1_v_relative"]
-    assert rel < 0.2, rel
+    assert rel < 0.04, rel
     v = res.frames[-1]["velocity"]
     assert np.max(np.abs(v[:, 1:])) < 1e-3 * 1e-4
     _conserves(res, energy_tol=1e-10, momentum_tol=1e-10)

@@ -9,6 +9,12 @@ equal-mass particles from a lattice (``x = x0 + (A / 2 pi) cos(2 pi x0)``), with
 velocity ``v = c A sin(2 pi x)`` and the adiabatic energy ``e = p / ((gamma - 1) rho)``,
 ``p = p0 (rho / rho0)^gamma``.
 
+Kernel: M4 in 1-D, M6 in 2-D and 3-D unless ``kernel`` is given. On a square or cubic
+lattice at a fixed h / dx, the multi-dimensional kernel sums give the SPH sound speed a small
+error that does not shrink with resolution, so the L1 error levels off instead of falling at
+second order: measured here after one period, M4 (h = 1.2 dx) levels off at about 9 % (2-D)
+and 6 % (3-D) of the amplitude, M6 at a few tenths of a per cent (benchmarks/accuracy.py).
+
 The reference is the linear solution ``delta(x - c t)``; after a whole number of periods it
 is the initial wave. The headline figure is L1(v_x) over all particles, also relative to the
 amplitude ``c A``. Viscosity is off by default (a smooth, linear flow has no shocks; with
@@ -34,7 +40,10 @@ def build_sound_wave(dim: int = 1, n: int = 64, rows: int = 0, amplitude: float 
         raise ValueError(f"dim must be 1, 2 or 3, got {dim}")
     if n < 8:
         raise ValueError(f"n must be >= 8 particles per wavelength, got {n}")
-    physics = Physics(dim=dim, box=(1.0,) * dim, **(physics_options or {}))
+    options = dict(physics_options or {})
+    if dim > 1:  # M4's lattice sums cost a resolution-independent error here (module doc)
+        options.setdefault("kernel", "m6")
+    physics = Physics(dim=dim, box=(1.0,) * dim, **options)
     # Across: enough rows that the kernel's reach (with the list's margin) fits twice.
     need = int(math.ceil(2.3 * physics.kernel_obj.support * physics.eta_h)) + 1
     rows = max(rows, need) if rows else need
@@ -95,7 +104,8 @@ SOUND_WAVE = register(SceneSpec(
     builder=build_sound_wave,
     defaults=dict(dim=1, n=64, rows=0, amplitude=1e-4, gamma=5.0 / 3.0, periods=1.0,
                   t_end=0.0),
-    docs=dict(dim="dimension (1, 2, 3)", n="particles per wavelength (the box is one)",
+    docs=dict(dim="dimension (1, 2, 3; M6 kernel in 2-D/3-D unless kernel is set)",
+              n="particles per wavelength (the box is one)",
               rows="lattice spacings across in 2-D/3-D (0: the fewest the kernel allows)",
               amplitude="delta rho / rho",
               gamma="adiabatic index", periods="run length in periods",
