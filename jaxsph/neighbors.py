@@ -20,12 +20,12 @@ support is listed (the triangle inequality on the two half-skins). A step whose 
 
 Candidates come from jax-md's cell list with cells sized for the typical reach; the few
 particles whose reach exceeds a cell ("large", e.g. the hot centre of a blast) are handled
-apart, in levels: a level holds the reaches up to s cells (s = 2, 4, 8, ...) and its rows
-search the (2 s + 1)^dim cells around them (or every particle, where that is cheaper); a
-large row lists its neighbours of its own and lower levels, and gives each lower one the
-pair back by transposition, so the list stays symmetric. The cell size is chosen on the host
-by a cost model (candidates tested per particle, large rows included) from quantiles of the
-reach.
+apart, in at most two levels: reaches up to 2 cells, whose rows search the 5^dim cells
+around them, and the rest, whose rows search a stencil of 1.5 times the largest reach (or
+every particle, where that is cheaper); a large row lists its neighbours of its own and
+lower levels, and gives each lower one the pair back by transposition, so the list stays
+symmetric. The cell size is chosen on the host by a cost model (candidates tested per
+particle, large rows included, plus a fixed cost per level) from quantiles of the reach.
 
 Allocation (sizing, and the first list) runs on the host with a k-d tree
 (``scipy.spatial.cKDTree``), so a new size costs no compilation of its own; the compiled
@@ -247,7 +247,7 @@ class NeighborSearch:
         position, h = jax.lax.stop_gradient(position), jax.lax.stop_gradient(h)
         growth = jnp.clip(h / nbrs.h_last, 1.0, 1.1)
         margin = nbrs.base_margin * growth**8  # room for about four steps at this rate
-        out = _build(self, position, h, margin, sizes=True)
+        out = _build(self, position, h, margin)
         return NeighborList(idx=out["idx"], extra_rows=out["extra_rows"],
                             extra_idx=out["extra_idx"], counts=out["counts"],
                             n_large=out["n_large"], position=position, h=h, margin=margin,
@@ -355,15 +355,14 @@ def _transposed(large: Array, ok: Array, cand: Array, offset: Array, n: int):
     return (ac, b, jnp.where(valid, offset[ac] + rank, 0), valid), count
 
 
-def _build(search: NeighborSearch, position: Array, h: Array, margin, sizes: bool) -> dict:
+def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     """The list at ``position`` and ``h``: ``idx``, ``extra_rows``, ``extra_idx``,
     ``counts`` (pairs per row), ``n_large`` and the overflow ``bits``.
 
     Small rows take the particles of their 3^dim cells (large ones excluded); each large
     particle's row takes those of the ``(2 s + 1)^dim`` cells around it (``s`` of its level
     in ``search.large``; every particle if 0), and its small neighbours get it back by
-    transposition, so the list stays symmetric. ``sizes=False``: only ``counts``,
-    ``n_large`` and ``bits`` (for sizing on the host).
+    transposition, so the list stays symmetric.
     """
     n, dim = position.shape
     reach = search.radius(h, margin)
@@ -414,7 +413,6 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin, sizes: boo
                     break
                 lo = hi
             larges, lcands, lcounts, lrank = [], [], [], []
-            tcount = jnp.zeros(n + 1, jnp.int32)
             for j, ((cap, s), member) in enumerate(zip(levels, members, strict=True)):
                 bits = bits | jnp.where(jnp.sum(member) > cap, LARGE_FULL, 0)
                 large = jnp.nonzero(member, size=cap, fill_value=n)[0].astype(jnp.int32)
@@ -430,33 +428,23 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin, sizes: boo
                 lcounts.append(jnp.sum(lok, axis=1, dtype=jnp.int32))
                 larges.append(large)
                 lrank.append(jnp.full(cap, j + 1, jnp.int32))
-                if sizes:
-                    # Compact each large row to its first K + K2 pairs (a longer row sets
-                    # SLOTS_FULL below anyway), so that the sort of the transposition sees
-                    # L (K + K2) entries rather than L times every candidate.
-                    lcands.append(_kth(jnp.cumsum(lok, axis=1, dtype=jnp.int32), lcand, 0,
-                                       width, n))
-                else:  # only the counts: no sort needed
-                    lower = lok & (lev[lcand] < j + 1)
-                    tcount = tcount.at[jnp.where(lower, lcand, n)].add(1)
+                # Compact each large row to its first K + K2 pairs (a longer row sets
+                # SLOTS_FULL below anyway), so that the sort of the transposition sees
+                # L (K + K2) entries rather than L times every candidate.
+                lcands.append(_kth(jnp.cumsum(lok, axis=1, dtype=jnp.int32), lcand, 0,
+                                   width, n))
             large = jnp.concatenate(larges)
             # A large row's transposed pairs come after its own (and add to its count).
             counts = counts.at[large].set(jnp.concatenate(lcounts), mode="drop")
-            if sizes:
-                lcand = jnp.concatenate(lcands)
-                lok = lcand < n
-                lower = lok & (lev[lcand] < jnp.concatenate(lrank)[:, None])
-                trans, tc = _transposed(large, lower, lcand, counts, n)
-                entries.append(trans)
-                entries.append(_ranked(large, lok, lcand))
-                counts = counts + tc
-            else:
-                counts = counts + tcount[:n]
+            lcand = jnp.concatenate(lcands)
+            lok = lcand < n
+            lower = lok & (lev[lcand] < jnp.concatenate(lrank)[:, None])
+            trans, tc = _transposed(large, lower, lcand, counts, n)
+            entries.append(trans)
+            entries.append(_ranked(large, lok, lcand))
+            counts = counts + tc
     bits = bits | jnp.where(jnp.max(counts) > K + K2, SLOTS_FULL, 0)
     out = {"counts": counts, "n_large": n_large}
-    if not sizes:
-        out["bits"] = bits
-        return out
     # Small rows: their own pairs come first in each row, in candidate order, read off the
     # running count of each row (a gather: much cheaper here than scattering every
     # candidate). Large rows and transposed pairs are few: they are scattered on top.
@@ -672,8 +660,6 @@ def _host_list(search: NeighborSearch, a: np.ndarray, b: np.ndarray, n: int):
     return idx, extra_rows, extra_idx, counts
 
 
-
-
 def _layout(counts: np.ndarray, mult: float) -> tuple[int, int, int]:
     """``(K, M, K2)`` minimising the slots ``n K + M K2`` for the pair counts seen.
 
@@ -743,9 +729,9 @@ def allocate(physics: Physics, position: Array, h: Array,
         """A capacity for ``need``: a full buffer grows by ``factor`` (a flow that filled it
         is likely to keep filling it, as a blast's hot region grows with its area, and every
         new size costs a compilation; cells, whose every slot is searched at each build,
-        double, the other buffers triple), one that grows without filling gets
-        half again its need; any other keeps its old size unless the need fell below half of it
-        (hysteresis, so that small swings do not recompile)."""
+        double, the other buffers triple), one that grows without filling gets half again
+        its need (``ahead``); any other keeps its old size unless the need fell below half
+        of it (hysteresis, so that small swings do not recompile)."""
         if not keep:
             return round_capacity(need)
         if grow & bit:
@@ -799,8 +785,8 @@ def allocate(physics: Physics, position: Array, h: Array,
     if keep:
         # K keeps its size unless the typical row changed; long rows go to the extra
         # block, which is made generous when rows overflowed without one (the rows that
-        # did are a step past the state seen here).
-        # A large set appearing makes long rows (its own, and its neighbours'): as if full.
+        # did are a step past the state seen here) or a large set appears (it makes long
+        # rows: its own, and its neighbours').
         slots_full = bool(grow & SLOTS_FULL) or (bool(levels) and not previous.large)
         # Where the typical row is nearly full (a compression as a whole), K itself grows.
         crowded = bool(grow & SLOTS_FULL) and np.mean(need >= 0.9 * previous.capacity) > 0.25
@@ -811,9 +797,8 @@ def allocate(physics: Physics, position: Array, h: Array,
             if slots_full and not previous.extra_rows:
                 rows_need = max(rows_need, n / 16)
             M = settle(rows_need, previous.extra_rows, EXTRA_FULL)
-            K2 = settle(max(float(need.max()) * mult - K, K, 1) if slots_full else
-                        max(float(need.max()) * mult - K, 1), previous.extra_capacity,
-                        SLOTS_FULL)
+            K2 = settle(max(float(need.max()) * mult - K, K if slots_full else 1),
+                        previous.extra_capacity, SLOTS_FULL)
         else:
             M, K2 = 0, 0
     K = min(K, max(n - 1, 1))
