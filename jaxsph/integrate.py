@@ -79,16 +79,19 @@ def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics:
 
 def make_step(physics: Physics, search: NeighborSearch,
               fixed_dt: float | None = None) -> Callable:
-    """``step(state, nbrs, params, t_end) -> (state, nbrs)``: one leapfrog step.
+    """``step(state, nbrs, params, t_end, scale=1) -> (state, nbrs)``: one leapfrog step.
 
-    ``dt`` is ``fixed_dt`` if given, else the criteria of the last CALCFORCE; it is
-    shortened so that the step lands exactly on ``t_end`` and is 0 once there.
+    ``dt`` is ``fixed_dt`` if given, else the criteria of the last CALCFORCE, times
+    ``scale``; it is shortened so that the step lands exactly on ``t_end`` and is 0 once
+    there.
     """
     _, shift = make_space(physics)
 
-    def step(state: SimState, nbrs: NeighborList, params: Params, t_end: Array):
+    def step(state: SimState, nbrs: NeighborList, params: Params, t_end: Array,
+             scale: Array | float = 1.0):
         p, d = state.particles, state.derivs
         dt = jnp.asarray(fixed_dt, d.dt.dtype) if fixed_dt is not None else d.dt
+        dt = dt * scale
         remaining = jnp.maximum(t_end - state.time, 0.0)
         last = dt >= remaining
         dt = jnp.where(last, remaining, dt)
@@ -248,33 +251,46 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
     once ``t_end`` is reached. At the first step that raises a status bit the state freezes
     (that step is discarded), so the returned state is the last good one; ``bad_step`` is the
     number of the discarded step and ``detail`` its overflow bits. ``observed`` is
-    :func:`observe` at the returned state (``None`` without ``with_observe``), so that saving
-    a frame needs no program of its own.
+    ``(fields, overflow bits)`` of :func:`observe` at the returned state (``None`` without
+    ``with_observe``), so that saving a frame needs no program of its own. It comes from one
+    more pass of the scan body, a step of length zero whose result is kept aside: the list
+    update and CALCFORCE at the state itself give the same density, pressure and h as
+    :func:`observe`, and the program holds one copy of the list build instead of two (the
+    build is the largest part of its compile time).
     """
     step = make_step(physics, search, fixed_dt)
 
     def chunk(state, nbrs, params, t_end, dt_min):
-        def body(carry, _):
-            s, nb, status, bad_step, bad_particle, detail = carry
-            active = (s.time < t_end) & (status == 0)
-            s_new, nb_new = jax.lax.cond(active, lambda: step(s, nb, params, t_end),
-                                         lambda: (s, nb))
+        def body(carry, observing):
+            s, nb, status, bad_step, bad_particle, detail, seen = carry
+            active = (s.time < t_end) & (status == 0) & ~observing
+            s_new, nb_new = jax.lax.cond(
+                active | observing,
+                lambda: step(s, nb, params, t_end, jnp.where(observing, 0.0, 1.0)),
+                lambda: (s, nb))
             code, particle, bits = status_of(s_new, nb_new, search, physics, dt_min)
             code = jnp.where(active, code, 0)
-            keep = code == 0
-            s = _tree_where(keep, s_new, s)
-            nb = _tree_where(keep, nb_new, nb)
+            keep = (code == 0) & ~observing
             first = (code != 0) & (status == 0)
-            bad_step = jnp.where(first, s_new.step, bad_step)
-            bad_particle = jnp.where(first, particle, bad_particle)
-            detail = jnp.where(first, bits, detail)
-            return (s, nb, status | code, bad_step, bad_particle, detail), None
+            d = s_new.derivs
+            fields = {"density": d.density, "pressure": d.pressure,
+                      "sound_speed": d.sound_speed, "smoothing_length": d.smoothing_length}
+            seen = (_tree_where(observing, fields, seen[0]),
+                    jnp.where(observing, (nb_new.overflow | d.overflow).astype(jnp.int32),
+                              seen[1]))
+            return (_tree_where(keep, s_new, s), _tree_where(keep, nb_new, nb),
+                    status | code, jnp.where(first, s_new.step, bad_step),
+                    jnp.where(first, particle, bad_particle),
+                    jnp.where(first, bits, detail), seen), None
 
         minus = jnp.asarray(-1, jnp.int32)
         zero = jnp.zeros((), jnp.int32)
-        init = (state, nbrs, zero, minus, minus, zero)
-        out, _ = jax.lax.scan(body, init, None, length=n_steps)
-        seen = observe(out[0], out[1], params, physics, search) if with_observe else None
-        return out + (seen,)
+        h = state.particles.smoothing_length
+        blank = {"density": jnp.zeros_like(h), "pressure": jnp.zeros_like(h),
+                 "sound_speed": jnp.zeros_like(h), "smoothing_length": jnp.zeros_like(h)}
+        init = (state, nbrs, zero, minus, minus, zero, (blank, zero))
+        flags = jnp.arange(n_steps + (1 if with_observe else 0)) == n_steps
+        out, _ = jax.lax.scan(body, init, flags)
+        return out[:6] + ((out[6] if with_observe else None),)
 
     return chunk

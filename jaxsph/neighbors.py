@@ -202,6 +202,7 @@ class NeighborSearch:
             level holds the particles whose reach lies between the previous level's s and
             its own s cell sizes (the first: above one cell, the last: everything above),
             and its rows search (2 s + 1)^dim cells (s = 0: all particles). Empty: none.
+        transposed: entries for the pairs that large rows give to lower levels' rows.
         ghost_capacity: per wall image, rows of near-wall particles (see :mod:`jaxsph.pairs`).
     """
 
@@ -212,6 +213,7 @@ class NeighborSearch:
     extra_rows: int = 0
     extra_capacity: int = 0
     large: tuple[tuple[int, int], ...] = ()
+    transposed: int = 0
     ghost_capacity: tuple[int, ...] = field(default=())
 
     @property
@@ -316,13 +318,6 @@ def _select(search: NeighborSearch, position: Array, reach: Array, rows: Array,
     return (cand < n) & (cand != rows[:, None]) & (rows[:, None] < n) & (r2 < lim * lim)
 
 
-def _ranked(rows: Array, ok: Array, cand: Array):
-    """Entries ``(row, column, rank in the row, valid)`` of a block of candidates."""
-    rank = jnp.cumsum(ok, axis=1, dtype=jnp.int32) - 1
-    return (jnp.broadcast_to(rows[:, None], ok.shape).reshape(-1), cand.reshape(-1),
-            rank.reshape(-1), ok.reshape(-1))
-
-
 def _kth(running: Array, cand: Array, start: int, width: int, n: int) -> Array:
     """``[R, width]``: each row's valid candidates of ranks ``start .. start + width - 1``
     (``n`` past the row's count), given the running count of valid ones along the row."""
@@ -333,15 +328,22 @@ def _kth(running: Array, cand: Array, start: int, width: int, n: int) -> Array:
     return jnp.where(at < C, got, n).astype(jnp.int32)
 
 
-def _transposed(large: Array, ok: Array, cand: Array, offset: Array, n: int):
-    """Entries giving each candidate ``a`` of a large row ``b`` the pair (a, b).
+def _transposed(large: Array, ok: Array, cand: Array, offset: Array, n: int, size: int):
+    """``(entries, count, full)``: entries giving each candidate ``a`` of a large row ``b``
+    (where ``ok``) the pair (a, b), ranked after the row's own ``offset`` pairs.
 
-    Ranked after the row's own ``offset`` pairs, in the order of a sort by ``a`` (one sort
-    of packed ``a T + t`` keys: on the CPU much faster than a stable argsort).
+    The valid ones are first gathered into ``size`` entries (``full`` if there are more),
+    then ranked in the order of one sort by ``a`` (of packed ``a T + t`` keys: on the CPU
+    much faster than a stable argsort).
     """
-    a = jnp.where(ok, cand, n).reshape(-1)
-    b = jnp.broadcast_to(large[:, None], ok.shape).reshape(-1)
-    T = a.shape[0]
+    flat = ok.reshape(-1)
+    at = jnp.cumsum(flat, dtype=jnp.int32) - 1
+    full = at[-1] >= size
+    slot = jnp.where(flat & (at < size), at, size)
+    a = jnp.full(size + 1, n, jnp.int32).at[slot].set(cand.reshape(-1).astype(jnp.int32))[:size]
+    b = jnp.full(size + 1, n, jnp.int32).at[slot].set(
+        jnp.broadcast_to(large[:, None], ok.shape).reshape(-1))[:size]
+    T = size
     key = jnp.sort(a.astype(jnp.int64) * T + jnp.arange(T, dtype=jnp.int64))
     order = (key % T).astype(jnp.int32)
     sa = (key // T).astype(jnp.int32)
@@ -352,7 +354,49 @@ def _transposed(large: Array, ok: Array, cand: Array, offset: Array, n: int):
     valid = a < n
     ac = jnp.minimum(a, n - 1)
     count = jnp.zeros(n, jnp.int32).at[ac].add(valid.astype(jnp.int32))
-    return (ac, b, jnp.where(valid, offset[ac] + rank, 0), valid), count
+    return (ac, b, jnp.where(valid, offset[ac] + rank, 0), valid), count, full
+
+
+# Rows of a large-reach level are searched in batches of this many, and only as many
+# batches as the level has members: its capacity (generous, so that a growing blast does
+# not re-allocate at every step) costs memory but no candidate tests.
+_LEVEL_BATCH = 32
+
+
+def _level_rows(search: NeighborSearch, position: Array, reach: Array, cl, large: Array,
+                count: Array, s: int, allowed: Array, width: int) -> tuple[Array, Array]:
+    """``(cand [L, width], count [L])``: the listed neighbours of the level's rows ``large``
+    (``[L]``, the ``count`` members first, then ``n``), each row compacted to its first
+    ``width`` pairs in candidate order, and each row's number of pairs. Candidates are the
+    ``(2 s + 1)^dim`` cells around the row (every particle if ``s == 0``), restricted to
+    ``allowed [n + 1]`` (the levels this row lists directly)."""
+    n, dim = position.shape
+    L = large.shape[0]
+    B = min(_LEVEL_BATCH, L)
+    batches = -(-L // B)
+    padded = jnp.concatenate([large, jnp.full(batches * B - L, n, jnp.int32)])
+    everyone = jnp.arange(n, dtype=jnp.int32)
+
+    def batch(i, carry):
+        out, counts = carry
+        at = (i * B).astype(jnp.int32)
+        rows = jax.lax.dynamic_slice(padded, (at,), (B,))
+        if s:
+            cand, _ = _cell_candidates(search.grid, position, dim, rows, s, cl=cl)
+        else:
+            cand = jnp.broadcast_to(everyone[None, :], (B, n))
+        ok = _select(search, position, reach, rows, cand) & allowed[cand]
+        kept = _kth(jnp.cumsum(ok, axis=1, dtype=jnp.int32), cand, 0, width, n)
+        out = jax.lax.dynamic_update_slice(out, kept, (at, jnp.int32(0)))
+        counts = jax.lax.dynamic_update_slice(counts, jnp.sum(ok, axis=1, dtype=jnp.int32),
+                                              (at,))
+        return out, counts
+
+    trips = (jnp.minimum(count, L).astype(jnp.int32) + B - 1) // B
+    init = (jnp.full((batches * B, width), n, jnp.int32), jnp.zeros(batches * B, jnp.int32))
+    out, counts = jax.lax.fori_loop(0, trips, batch, init)
+    return out[:L], counts[:L]
+
 
 
 def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
@@ -371,7 +415,7 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     grid = search.grid
     K, M, K2 = search.capacity, search.extra_rows, search.extra_capacity
     n_large = jnp.asarray(0, jnp.int32)
-    entries = []
+    entries, own = [], None
     if grid is None:
         cand = jnp.broadcast_to(rows[None, :], (n, n))
         ok = _select(search, position, reach, rows, cand)
@@ -400,7 +444,6 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
             # of level j lists its candidates of levels <= j + 1 directly and gives the pair
             # to those of lower levels by transposition (a lower level's stencil may not
             # reach it).
-            width = K + K2
             members, lo = [], cs
             lev = jnp.zeros(n + 1, jnp.int32).at[n].set(len(levels) + 1)
             for j, (_, s) in enumerate(levels):
@@ -414,34 +457,28 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
                 lo = hi
             larges, lcands, lcounts, lrank = [], [], [], []
             for j, ((cap, s), member) in enumerate(zip(levels, members, strict=True)):
-                bits = bits | jnp.where(jnp.sum(member) > cap, LARGE_FULL, 0)
+                members_j = jnp.sum(member)
+                bits = bits | jnp.where(members_j > cap, LARGE_FULL, 0)
                 large = jnp.nonzero(member, size=cap, fill_value=n)[0].astype(jnp.int32)
-                if s:
-                    lcand, _ = _cell_candidates(grid, position, dim, large, s, cl=cl)
-                    if j == len(members) - 1:
-                        too_far = jnp.any((large < n) & (reach[jnp.minimum(large, n - 1)]
-                                                         > s * cs))
-                        bits = bits | jnp.where(too_far, LARGE_FULL, 0)
-                else:
-                    lcand = jnp.broadcast_to(rows[None, :], (cap, n))
-                lok = _select(search, position, reach, large, lcand) & (lev[lcand] <= j + 1)
-                lcounts.append(jnp.sum(lok, axis=1, dtype=jnp.int32))
+                if s and j == len(members) - 1:
+                    too_far = jnp.any((large < n) & (reach[jnp.minimum(large, n - 1)]
+                                                     > s * cs))
+                    bits = bits | jnp.where(too_far, LARGE_FULL, 0)
+                lcand, lcount = _level_rows(search, position, reach, cl, large, members_j,
+                                            s, lev <= j + 1, K + K2)
+                lcounts.append(lcount)
                 larges.append(large)
                 lrank.append(jnp.full(cap, j + 1, jnp.int32))
-                # Compact each large row to its first K + K2 pairs (a longer row sets
-                # SLOTS_FULL below anyway), so that the sort of the transposition sees
-                # L (K + K2) entries rather than L times every candidate.
-                lcands.append(_kth(jnp.cumsum(lok, axis=1, dtype=jnp.int32), lcand, 0,
-                                   width, n))
+                lcands.append(lcand)
             large = jnp.concatenate(larges)
             # A large row's transposed pairs come after its own (and add to its count).
             counts = counts.at[large].set(jnp.concatenate(lcounts), mode="drop")
-            lcand = jnp.concatenate(lcands)
-            lok = lcand < n
-            lower = lok & (lev[lcand] < jnp.concatenate(lrank)[:, None])
-            trans, tc = _transposed(large, lower, lcand, counts, n)
+            own = (large, jnp.concatenate(lcands))
+            lower = (own[1] < n) & (lev[own[1]] < jnp.concatenate(lrank)[:, None])
+            trans, tc, t_full = _transposed(large, lower, own[1], counts, n,
+                                            search.transposed)
+            bits = bits | jnp.where(t_full, LARGE_FULL, 0)
             entries.append(trans)
-            entries.append(_ranked(large, lok, lcand))
             counts = counts + tc
     bits = bits | jnp.where(jnp.max(counts) > K + K2, SLOTS_FULL, 0)
     out = {"counts": counts, "n_large": n_large}
@@ -453,6 +490,8 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     idx = _kth(running, cand, 0, K, n)
     long_rows = counts > K
     bits = bits | jnp.where(jnp.sum(long_rows) > M, EXTRA_FULL, 0)
+    if own is not None:  # the large rows' own pairs, already compacted in rank order
+        idx = idx.at[own[0]].set(own[1][:, :K], mode="drop")
     if entries:
         er, ec, ek, ev = (jnp.concatenate(x) for x in zip(*entries, strict=True))
         er = jnp.minimum(er, n - 1)
@@ -463,9 +502,11 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
         rows_c = jnp.minimum(extra_rows, n - 1)
         extra_idx = _kth(running[rows_c], cand[rows_c], K, K2, n)
         extra_idx = jnp.where((extra_rows < n)[:, None], extra_idx, n)
+        where = jnp.full(n + 1, M, jnp.int32).at[extra_rows].set(
+            jnp.arange(M, dtype=jnp.int32), mode="drop")
+        if own is not None:
+            extra_idx = extra_idx.at[where[own[0]]].set(own[1][:, K:], mode="drop")
         if entries:
-            where = jnp.full(n + 1, M, jnp.int32).at[extra_rows].set(
-                jnp.arange(M, dtype=jnp.int32), mode="drop")
             slot = ek - K
             keep = ev & (slot >= 0) & (slot < K2) & (where[er] < M)
             extra_idx = jnp.concatenate([extra_idx, jnp.full((M, 1), n, jnp.int32)], axis=1)
@@ -552,6 +593,8 @@ def _large_levels(physics: Physics, grid: CellGrid, reaches: list, n: int,
     levels, lo = [], 1.0
     for j, s in enumerate(plan):
         fits = 2 * s + 1 <= min(grid.cells[:dim]) and (2 * s + 1) ** dim * grid.capacity < n
+        if j and previous and previous[-1][1] == 0:
+            fits = False  # the top level searched every particle: it keeps doing so
         last = j == len(plan) - 1 or not fits
         floor = lo / 1.25 if j else lo  # (the first level's floor is the cell itself)
         count = max(int(np.sum((c > floor) & ((c <= s) | last))) for c in cells)
@@ -598,6 +641,23 @@ def _choose_grid(physics: Physics, pos: np.ndarray, reach: np.ndarray,
         if cand[0] < best[0]:
             best = cand
     return best
+
+
+def _level_of(search: NeighborSearch, reach: np.ndarray) -> np.ndarray:
+    """Host: each particle's level (0: small, j + 1: level j of ``search.large``), as the
+    compiled build assigns them."""
+    lev = np.zeros(reach.shape[0], np.int64)
+    if search.grid is None or not search.large:
+        return lev
+    cs, lo = search.grid.cell_size, search.grid.cell_size
+    for j, (_, s) in enumerate(search.large):
+        last = j == len(search.large) - 1 or not s
+        member = (reach > lo) if last else (reach > lo) & (reach <= s * cs)
+        lev[member] = j + 1
+        if last:
+            break
+        lo = s * cs
+    return lev
 
 
 def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
@@ -766,14 +826,23 @@ def allocate(physics: Physics, position: Array, h: Array,
                              f"{tuple(physics.box)} vs reach {r_max:.4g}")
     levels: tuple = ()
     full = bool(grow & LARGE_FULL)
+    # A large set appearing during a run is a blast or a free surface setting in: its hot,
+    # thin region keeps growing, the gas it sweeps up crowds the cells, and its rows are
+    # long. Its buffers are sized for that at once (a level's capacity costs memory, not
+    # candidate tests), since every re-allocation costs a compilation.
+    onset = keep and full and not previous.large
+    if onset and grid is not None:
+        grid = replace(grid, capacity=max(grid.capacity,
+                                          round_capacity(2 * previous.grid.capacity)))
     if grid is not None and (large > 0 or full):
         # Large rows cost little (a stencil of cells each): be generous, since a filling
         # large set keeps filling (a blast's centre, a free surface).
-        prev = dict((st, cap) for cap, st in previous.large) if keep else {}
+        prev = [cap for cap, _ in previous.large] if keep else []
         plan = _large_levels(physics, grid, reaches, n, previous.large if keep else (),
-                             headroom=3.0 if full else 1.5, force=full)
-        levels = tuple((min(settle(need if j else max(need, n / 32), prev.get(st, 0),
-                                   LARGE_FULL), n), st)
+                             headroom=10.0 if onset else 3.0 if full else 1.5, force=full)
+        floor = (n / 8, n / 32) if onset else (n / 32, 0)
+        levels = tuple((min(settle(max(need, floor[min(j, 1)]),
+                                   prev[j] if j < len(prev) else 0, LARGE_FULL), n), st)
                        for j, (need, st) in enumerate(plan))
     search = NeighborSearch(physics=physics, settings=settings, capacity=1, grid=grid,
                             large=levels)
@@ -797,13 +866,21 @@ def allocate(physics: Physics, position: Array, h: Array,
             if slots_full and not previous.extra_rows:
                 rows_need = max(rows_need, n / 16)
             M = settle(rows_need, previous.extra_rows, EXTRA_FULL)
-            K2 = settle(max(float(need.max()) * mult - K, K if slots_full else 1),
-                        previous.extra_capacity, SLOTS_FULL)
+            K2 = settle(max(float(need.max()) * mult - K, (4 * K if onset else K)
+                            if slots_full else 1), previous.extra_capacity, SLOTS_FULL)
         else:
             M, K2 = 0, 0
     K = min(K, max(n - 1, 1))
     M = min(M, n)
     search = replace(search, capacity=K, extra_rows=M, extra_capacity=K2 if M else 0)
+    if levels:
+        # The pairs large rows give back to lower levels: at least K per large slot (the
+        # large set's own headroom), and every state seen with room to grow.
+        given = max(int(np.sum(_level_of(search, r)[b] > _level_of(search, r)[a]))
+                    for (a, b), r in zip(pairs, reaches, strict=True))
+        prev_t = previous.transposed if keep else 0
+        t_need = max(given * mult, search.large_capacity * K / 2)
+        search = replace(search, transposed=settle(t_need, prev_t, LARGE_FULL))
     pos_j, h_j = jnp.asarray(position), jnp.asarray(h)
     lists = [_host_list(search, a, b, n) for a, b in pairs]
     idx, extra_rows, extra_idx, counts = lists[0]

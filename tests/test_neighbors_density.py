@@ -131,6 +131,35 @@ def test_overflow_is_flagged():
     assert bool(search.build(jnp.asarray(packed), h, nbrs).did_buffer_overflow)
 
 
+def test_large_levels_follow_their_members_not_their_capacity():
+    """Large rows are searched in batches, as many as a level has members: a level with far
+    more room than members, searched over several batches, lists exactly the pairs of a
+    tight one; a buffer for the pairs given back to lower levels that is too small raises
+    LARGE_FULL instead of losing them."""
+    from dataclasses import replace
+
+    from jaxsph.neighbors import _LEVEL_BATCH, LARGE_FULL
+
+    rng = np.random.default_rng(3)
+    n = 1600
+    pos = rng.uniform(0, 1, (n, 2))
+    h = 0.015 * rng.uniform(1.0, 1.3, n)
+    few = rng.uniform(0, 1, n) < 0.08
+    h[few] *= 6.0 ** rng.uniform(0.3, 1, few.sum())
+    physics = Physics(dim=2, box=(1.0, 1.0))
+    search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h),
+                            NeighborSettings(method="cell"))
+    assert search.large and int(nbrs.n_large) > _LEVEL_BATCH  # several batches of rows
+    listed = _list_pairs(nbrs)
+    roomy = replace(search, large=tuple((min(4 * cap, n), s) for cap, s in search.large))
+    built = jax.jit(roomy.build)(jnp.asarray(pos), jnp.asarray(h), nbrs)
+    assert int(built.overflow) == 0
+    assert _list_pairs(built) == listed
+    tight = replace(search, transposed=8)
+    assert int(jax.jit(tight.build)(jnp.asarray(pos), jnp.asarray(h), nbrs).overflow) \
+        & LARGE_FULL
+
+
 def _lattice(dim, n, dx, offset=0.5):
     axes = [(np.arange(n) + offset) * dx] * dim
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)

@@ -45,3 +45,34 @@ def test_forced_overflow_is_recovered_and_matches_a_large_list():
                                    atol=1e-12 * np.max(np.abs(x)), err_msg=field)
     # The flow really compressed: the densest particle gained neighbours.
     assert float(jnp.max(tight.final.derivs.density)) > 1.3
+
+
+def test_a_chunk_observes_its_final_state_as_observe_does():
+    """The fields a chunk hands out for saving (from its zero-length pass) are those of
+    :func:`observe` at the returned state, and that pass leaves the state untouched."""
+    import jax
+
+    from jaxsph.integrate import bootstrap, make_chunk, make_step, observe
+
+    p, physics = _converging_flow()
+    params = jaxsph.Params.create()
+    p, search, nbrs = jaxsph.prepare(p, params, physics,
+                                     jaxsph.NeighborSettings(capacity_multiplier=3.0))
+    state = bootstrap(p, nbrs, params, physics, search)
+    t_end, dt_min = jnp.asarray(1.0), jnp.asarray(1e-12)
+    out = jax.jit(make_chunk(physics, search, 6))(state, nbrs, params, t_end, dt_min)
+    final, nb, status, _, _, _, (fields, bits) = out
+    assert int(status) == 0 and int(bits) == 0 and int(final.step) == 6
+    ref, ref_bits = observe(final, nb, params, physics, search)
+    assert int(ref_bits) == 0
+    for key, value in ref.items():
+        np.testing.assert_allclose(np.asarray(fields[key]), np.asarray(value), rtol=1e-12,
+                                   err_msg=key)
+    # The same six steps one at a time: the extra pass changed nothing.
+    step = jax.jit(make_step(physics, search))
+    s, b = state, nbrs
+    for _ in range(6):
+        s, b = step(s, b, params, t_end)
+    np.testing.assert_array_equal(np.asarray(s.particles.position),
+                                  np.asarray(final.particles.position))
+    np.testing.assert_array_equal(np.asarray(s.derivs.accel), np.asarray(final.derivs.accel))
