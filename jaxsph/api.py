@@ -19,7 +19,7 @@ from .neighbors import NeighborSettings
 from .scenes import SCENES, Scene, make_scene
 
 RUN_OPTIONS = ("fixed_dt", "chunk_steps", "max_steps", "dt_min", "capacity_multiplier",
-               "cutoff_margin", "skin", "neighbor_method")
+               "cutoff_margin", "skin", "neighbor_method", "blast")
 
 
 @dataclass
@@ -58,6 +58,16 @@ def _num(name, value, kind=float, default=None):
         except ValueError:
             raise ValueError(f"{name} must be a number, got {value!r}") from None
     return kind(value)
+
+
+def _flag(name, value) -> bool:
+    if isinstance(value, str):
+        if value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    return bool(value)
 
 
 def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
@@ -131,7 +141,7 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
         **overrides: scene parameters, physics options (kernel, formulation, eta_h, ...),
             ``alpha``/``beta``, and run options ``fixed_dt``, ``chunk_steps``, ``max_steps``,
             ``dt_min``, ``capacity_multiplier``, ``cutoff_margin``, ``skin``,
-            ``neighbor_method``.
+            ``neighbor_method``, ``blast`` (see :class:`~jaxsph.neighbors.NeighborSettings`).
 
     Raises:
         ValueError: bad input, before anything compiles.
@@ -164,7 +174,8 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
             cutoff_margin=_num("cutoff_margin", run_kw.get("cutoff_margin"), float,
                                base.cutoff_margin),
             skin=_num("skin", run_kw.get("skin"), float, base.skin),
-            method=run_kw.get("neighbor_method", base.method))
+            method=run_kw.get("neighbor_method", base.method),
+            blast=_flag("blast", run_kw.get("blast", base.blast)))
     fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
     chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)
     max_steps = _num("max_steps", run_kw.get("max_steps"), int, 10_000_000)

@@ -24,8 +24,12 @@ apart, in at most two levels: reaches up to 2 cells, whose rows search the 5^dim
 around them, and the rest, whose rows search a stencil of 1.5 times the largest reach (or
 every particle, where that is cheaper); a large row lists its neighbours of its own and
 lower levels, and gives each lower one the pair back by transposition, so the list stays
-symmetric. The cell size is chosen on the host by a cost model (candidates tested per
-particle, large rows included, plus a fixed cost per level) from quantiles of the reach.
+symmetric. A level's rows are searched in batches (a loop with as many trips as the level
+has members), so its capacity, which is generous because a blast's hot region keeps
+growing, costs memory and no candidate tests; the pairs given back are gathered into a
+buffer of their own (``transposed``) before they are ranked. The cell size is chosen on the
+host by a cost model (candidates tested per particle, large rows included, plus a fixed
+cost per level) from quantiles of the reach.
 
 Allocation (sizing, and the first list) runs on the host with a k-d tree
 (``scipy.spatial.cKDTree``), so a new size costs no compilation of its own; the compiled
@@ -95,6 +99,10 @@ class NeighborSettings:
         skin: room for particles to move, as a fraction of each particle's reach.
         method: "auto" (cell list where it fits and the system is not tiny), "cell" or
             "brute" (every particle tests every other, O(n^2)).
+        blast: the flow is a blast (its hot centre's h grows many-fold while the gas it
+            sweeps up crowds the cells): when particles first reach past a cell, every
+            buffer is sized for what follows at once, not grown step by step (each
+            re-allocation costs a compilation). The blast scenes set it.
 
     The defaults (margin 1.05, skin 0.1) were measured on the 32^3 box of
     ``benchmarks/bench_box3d.py``.
@@ -104,6 +112,7 @@ class NeighborSettings:
     cutoff_margin: float = 1.05
     skin: float = 0.1
     method: str = "auto"
+    blast: bool = False
 
     def __post_init__(self):
         if not self.capacity_multiplier >= 1.0:
@@ -800,6 +809,14 @@ def allocate(physics: Physics, position: Array, h: Array,
             return int(old)  # nothing shrinks while recovering from an overflow
         return round_capacity(need * ahead if need > old else need)
 
+    full = bool(grow & LARGE_FULL)
+    # In a blast, a large set appearing during the run is its hot centre setting in: it
+    # keeps growing, the gas it sweeps up crowds the cells, and its rows are long. Its
+    # buffers are sized for that at once (a level's capacity costs memory, not candidate
+    # tests), since every re-allocation costs a compilation. (A smooth flow whose highest
+    # reaches crossed the cell size looks the same at that moment, h spread by 2 %, but its
+    # large set stays small and its rows short: hence the setting.)
+    onset = keep and full and not previous.large and settings.blast
     mult = settings.capacity_multiplier
     grid, large = None, 0
     if settings.method != "brute" and not (keep and previous.grid is None):
@@ -825,12 +842,6 @@ def allocate(physics: Physics, position: Array, h: Array,
             raise ValueError(f"a cell list needs at least 3 cells per side: box "
                              f"{tuple(physics.box)} vs reach {r_max:.4g}")
     levels: tuple = ()
-    full = bool(grow & LARGE_FULL)
-    # A large set appearing during a run is a blast or a free surface setting in: its hot,
-    # thin region keeps growing, the gas it sweeps up crowds the cells, and its rows are
-    # long. Its buffers are sized for that at once (a level's capacity costs memory, not
-    # candidate tests), since every re-allocation costs a compilation.
-    onset = keep and full and not previous.large
     if onset and grid is not None:
         grid = replace(grid, capacity=max(grid.capacity,
                                           round_capacity(2 * previous.grid.capacity)))
@@ -854,9 +865,9 @@ def allocate(physics: Physics, position: Array, h: Array,
     if keep:
         # K keeps its size unless the typical row changed; long rows go to the extra
         # block, which is made generous when rows overflowed without one (the rows that
-        # did are a step past the state seen here) or a large set appears (it makes long
-        # rows: its own, and its neighbours').
-        slots_full = bool(grow & SLOTS_FULL) or (bool(levels) and not previous.large)
+        # did are a step past the state seen here) or a blast's large set appears (it
+        # makes long rows: its own, and its neighbours').
+        slots_full = bool(grow & SLOTS_FULL) or onset
         # Where the typical row is nearly full (a compression as a whole), K itself grows.
         crowded = bool(grow & SLOTS_FULL) and np.mean(need >= 0.9 * previous.capacity) > 0.25
         K = settle(K, previous.capacity, SLOTS_FULL if crowded else 0, ahead=1.0)

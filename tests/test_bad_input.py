@@ -149,3 +149,8 @@ def test_bad_run_options():
         jaxsph.run("sod", precision="f16")
     with pytest.raises(ValueError, match="capacity_multiplier must be >= 1"):
         jaxsph.run("sod", capacity_multiplier=0.5)
+
+
+def test_a_bad_blast_flag_is_refused():
+    with pytest.raises(ValueError, match="blast must be true or false"):
+        jaxsph.run("sod", n=40, t_end=0.01, blast="maybe")

@@ -236,3 +236,31 @@ def test_padded_slots_have_finite_gradients():
     gx, gh = jax.grad(loss, argnums=(0, 1))(jnp.asarray(pos), jnp.full(64, 0.08))
     assert np.all(np.isfinite(np.asarray(gx))) and np.all(np.isfinite(np.asarray(gh)))
     assert np.any(np.asarray(gx) != 0)
+
+
+def test_a_blast_is_sized_at_its_onset():
+    """With ``blast`` set, the first large set of a run gets room for a blast's growth at
+    once (levels of n/8, rows continuing to 5 K, cells of twice the capacity); without it,
+    a smooth flow's few crossing particles get a small set and the rows they need."""
+    from jaxsph.neighbors import LARGE_FULL
+
+    rng = np.random.default_rng(4)
+    n = 2500
+    ax = (np.arange(50) + 0.5) / 50
+    pos = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
+    h = np.full(n, 1.2 / 50)
+    physics = Physics(dim=2, box=(1.0, 1.0))
+    sized = {}
+    for blast in (False, True):
+        settings = NeighborSettings(method="cell", blast=blast)
+        first, _ = allocate(physics, jnp.asarray(pos), jnp.asarray(h), settings)
+        assert not first.large
+        hot = h * np.where(rng.uniform(0, 1, n) < 0.01, 1.3, 1.0)  # a few past the cells
+        sized[blast], nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(hot), settings,
+                                      previous=first, grow=LARGE_FULL)
+        assert int(nbrs.overflow) == 0
+    calm, blast = sized[False], sized[True]
+    assert blast.large[0][0] >= n / 8 > calm.large[0][0]
+    assert calm.extra_rows < n / 16 <= blast.extra_rows
+    assert blast.extra_capacity >= 4 * blast.capacity > calm.extra_capacity
+    assert blast.grid.capacity >= 2 * calm.grid.capacity

@@ -101,5 +101,6 @@ NOH = register(SceneSpec(
               t_end="end time (< 1)", ic="lattice or glass", seed="seed of the glass"),
     # The shocked gas moves about a smoothing length in a few steps: a wider skin rebuilds the
     # list less often (measured on the 64^2 Sedov: 62 s against 122 s at the default 0.1).
-    run_defaults=dict(skin=0.3),
+    # blast: the list is sized for the blast's growth when its hot region first appears.
+    run_defaults=dict(skin=0.3, blast=True),
 ))
