@@ -876,7 +876,7 @@ def allocate(physics: Physics, position: Array, h: Array,
             rows_need = long_rows * mult + 4
             if slots_full and not previous.extra_rows:
                 rows_need = max(rows_need, n / 16)
-            M = settle(rows_need, previous.extra_rows, EXTRA_FULL)
+            M = settle(rows_need, previous.extra_rows, EXTRA_FULL, 2.0)
             K2 = settle(max(float(need.max()) * mult - K, (4 * K if onset else K)
                             if slots_full else 1), previous.extra_capacity, SLOTS_FULL)
         else:
