@@ -17,6 +17,7 @@ from .io.hdf5 import write_snapshot
 from .metrics import conservation, l1_errors, physical_positions
 from .neighbors import NeighborSettings
 from .scenes import SCENES, Scene, make_scene
+from .scenes.base import _coerce
 
 RUN_OPTIONS = ("fixed_dt", "chunk_steps", "max_steps", "dt_min", "capacity_multiplier",
                "cutoff_margin", "skin", "neighbor_method", "blast")
@@ -58,16 +59,6 @@ def _num(name, value, kind=float, default=None):
         except ValueError:
             raise ValueError(f"{name} must be a number, got {value!r}") from None
     return kind(value)
-
-
-def _flag(name, value) -> bool:
-    if isinstance(value, str):
-        if value.lower() in ("1", "true", "yes", "on"):
-            return True
-        if value.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"{name} must be true or false, got {value!r}")
-    return bool(value)
 
 
 def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
@@ -175,7 +166,7 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
                                base.cutoff_margin),
             skin=_num("skin", run_kw.get("skin"), float, base.skin),
             method=run_kw.get("neighbor_method", base.method),
-            blast=_flag("blast", run_kw.get("blast", base.blast)))
+            blast=bool(_coerce("blast", run_kw.get("blast", base.blast), base.blast)))
     fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
     chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)
     max_steps = _num("max_steps", run_kw.get("max_steps"), int, 10_000_000)

@@ -408,6 +408,24 @@ def _level_rows(search: NeighborSearch, position: Array, reach: Array, cl, large
 
 
 
+def _level_of(search: NeighborSearch, reach, xp=np):
+    """Each particle's level (0: small, j + 1: level j of ``search.large``) from its
+    reach; ``xp`` is numpy (host sizing) or jax.numpy (the compiled build), which assign
+    them alike."""
+    lev = xp.zeros(reach.shape[0], xp.int32)
+    if search.grid is None or not search.large:
+        return lev
+    cs = lo = search.grid.cell_size
+    for j, (_, s) in enumerate(search.large):
+        last = j == len(search.large) - 1 or not s
+        member = (reach > lo) if last else (reach > lo) & (reach <= s * cs)
+        lev = xp.where(member, j + 1, lev)
+        if last:
+            break
+        lo = s * cs
+    return lev
+
+
 def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     """The list at ``position`` and ``h``: ``idx``, ``extra_rows``, ``extra_idx``,
     ``counts`` (pairs per row), ``n_large`` and the overflow ``bits``.
@@ -453,17 +471,9 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
             # of level j lists its candidates of levels <= j + 1 directly and gives the pair
             # to those of lower levels by transposition (a lower level's stencil may not
             # reach it).
-            members, lo = [], cs
-            lev = jnp.zeros(n + 1, jnp.int32).at[n].set(len(levels) + 1)
-            for j, (_, s) in enumerate(levels):
-                hi = s * cs
-                last = j == len(levels) - 1 or not s
-                member = (reach > lo) if last else (reach > lo) & (reach <= hi)
-                members.append(member)
-                lev = lev.at[:n].set(jnp.where(member, j + 1, lev[:n]))
-                if last:
-                    break
-                lo = hi
+            own_level = _level_of(search, reach, jnp)
+            members = [own_level == j + 1 for j in range(len(levels))]
+            lev = jnp.concatenate([own_level, jnp.full(1, len(levels) + 1, jnp.int32)])
             larges, lcands, lcounts, lrank = [], [], [], []
             for j, ((cap, s), member) in enumerate(zip(levels, members, strict=True)):
                 members_j = jnp.sum(member)
@@ -650,23 +660,6 @@ def _choose_grid(physics: Physics, pos: np.ndarray, reach: np.ndarray,
         if cand[0] < best[0]:
             best = cand
     return best
-
-
-def _level_of(search: NeighborSearch, reach: np.ndarray) -> np.ndarray:
-    """Host: each particle's level (0: small, j + 1: level j of ``search.large``), as the
-    compiled build assigns them."""
-    lev = np.zeros(reach.shape[0], np.int64)
-    if search.grid is None or not search.large:
-        return lev
-    cs, lo = search.grid.cell_size, search.grid.cell_size
-    for j, (_, s) in enumerate(search.large):
-        last = j == len(search.large) - 1 or not s
-        member = (reach > lo) if last else (reach > lo) & (reach <= s * cs)
-        lev[member] = j + 1
-        if last:
-            break
-        lo = s * cs
-    return lev
 
 
 def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
@@ -887,8 +880,9 @@ def allocate(physics: Physics, position: Array, h: Array,
     if levels:
         # The pairs large rows give back to lower levels: at least K per large slot (the
         # large set's own headroom), and every state seen with room to grow.
-        given = max(int(np.sum(_level_of(search, r)[b] > _level_of(search, r)[a]))
-                    for (a, b), r in zip(pairs, reaches, strict=True))
+        levs = [_level_of(search, r) for r in reaches]
+        given = max(int(np.sum(lev[b] > lev[a]))
+                    for (a, b), lev in zip(pairs, levs, strict=True))
         prev_t = previous.transposed if keep else 0
         t_need = max(given * mult, search.large_capacity * K / 2)
         search = replace(search, transposed=settle(t_need, prev_t, LARGE_FULL))
