@@ -83,7 +83,7 @@ class RunStats:
     retried_chunks: int = 0
     compiled_chunks: int = 0
     neighbor_capacity: int = 0
-    list_builds: int = 0
+    list_builds: int = 0  # lists built over the run (in kept chunks), allocations included
     list_info: dict = field(default_factory=dict)  # slots vs real pairs at the end
     recovered_at: list = field(default_factory=list)  # (step, status, detail) per recovery
 
@@ -219,6 +219,7 @@ def _reallocate(ctx):
         previous=ctx["search"], grow=ctx["grow"], margin=ctx["margin"],
         also=((frozen.particles.position, frozen.particles.smoothing_length),))
     ctx["grow"] = 0
+    ctx["stats"].list_builds += 1  # the allocation's own
 
 
 def _worth_resizing(ctx, state: SimState, nbrs: NeighborList, stats: RunStats,
@@ -314,6 +315,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     stats = RunStats()
     t_setup = _time.perf_counter()
     particles, search, nbrs = prepare(particles, params, physics, settings)
+    stats.list_builds = 1
     params = params.astype(physics.dtype)
     dtype = particles.position.dtype
     state = jax.jit(bootstrap, static_argnames=("physics", "search"))(
@@ -323,6 +325,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     if int(state.derivs.overflow):
         search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
                                 settings, previous=search, grow=int(state.derivs.overflow))
+        stats.list_builds += 1
         state = jax.jit(bootstrap, static_argnames=("physics", "search"))(
             particles, nbrs, params, physics=physics, search=search)
     first_dt = fixed_dt if fixed_dt is not None else float(state.derivs.dt)
@@ -412,6 +415,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
                        f"< t_end = {t_stop}", int(state.step), None, state)
         retries = 0
         state = new_state
+        stats.list_builds += int(new_nbrs.builds) - int(nbrs.builds)
         ctx["nbrs"] = nbrs = new_nbrs
         stats.chunks += 1
         if save_frames:
@@ -426,10 +430,10 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
                                     previous=ctx["search"], margin=ctx["margin"])
             ctx["search"], ctx["nbrs"] = search, nbrs
             stats.resizes += 1
+            stats.list_builds += 1
     physics, search, nbrs = ctx["physics"], ctx["search"], ctx["nbrs"]
     stats.steps = int(state.step)
     stats.neighbor_capacity = int(nbrs.idx.shape[1])
-    stats.list_builds = int(nbrs.builds)
     stats.list_info = list_stats(search, nbrs, nbrs.h)
     if not frames or frames[-1]["step"] != int(state.step):
         frames.append(frame_of(state, observe_at(state, nbrs, params)))

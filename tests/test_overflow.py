@@ -37,6 +37,9 @@ def test_forced_overflow_is_recovered_and_matches_a_large_list():
     _, _, first = jaxsph.prepare(p, params, physics,
                                  jaxsph.NeighborSettings(capacity_multiplier=1.0))
     assert tight.stats.list_info["slots"] > first.idx.shape[1]  # the list grew
+    # Builds are counted over the run: the lists a re-allocation replaced count too.
+    assert roomy.stats.list_builds == int(roomy.nbrs.builds) > 1
+    assert tight.stats.list_builds >= int(tight.nbrs.builds) + tight.stats.reallocations
     assert int(tight.final.step) == int(roomy.final.step)
     a, b = tight.final.particles, roomy.final.particles
     for field in ("position", "velocity", "internal_energy", "smoothing_length"):
