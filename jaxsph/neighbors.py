@@ -868,7 +868,7 @@ def allocate(physics: Physics, position: Array, h: Array,
         if long_rows or previous.extra_rows or slots_full:
             rows_need = long_rows * mult + 4
             if slots_full and not previous.extra_rows:
-                rows_need = max(rows_need, n / 16)
+                rows_need = max(rows_need, n / 32)
             M = settle(rows_need, previous.extra_rows, EXTRA_FULL, 2.0)
             K2 = settle(max(float(need.max()) * mult - K, (4 * K if onset else K)
                             if slots_full else 1), previous.extra_capacity, SLOTS_FULL)

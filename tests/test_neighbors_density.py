@@ -240,7 +240,7 @@ def test_padded_slots_have_finite_gradients():
 
 def test_a_blast_is_sized_at_its_onset():
     """With ``blast`` set, the first large set of a run gets room for a blast's growth at
-    once (levels of n/8, rows continuing to 5 K, cells of twice the capacity); without it,
+    once (levels of n/8, n/32 rows continuing to 5 K, cells of twice the capacity); without it,
     a smooth flow's few crossing particles get a small set and the rows they need."""
     from jaxsph.neighbors import LARGE_FULL
 
@@ -261,6 +261,7 @@ def test_a_blast_is_sized_at_its_onset():
         assert int(nbrs.overflow) == 0
     calm, blast = sized[False], sized[True]
     assert blast.large[0][0] >= n / 8 > calm.large[0][0]
-    assert calm.extra_rows < n / 16 <= blast.extra_rows
+    assert blast.extra_rows >= n / 32
+    assert blast.extra_rows * blast.extra_capacity > 4 * calm.extra_rows * calm.extra_capacity
     assert blast.extra_capacity >= 4 * blast.capacity > calm.extra_capacity
     assert blast.grid.capacity >= 2 * calm.grid.capacity
