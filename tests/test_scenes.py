@@ -89,14 +89,14 @@ def test_sedov_reference_radius_is_the_similarity_constant():
 def test_noh_2d_plateau_and_shock_position():
     """A 2-D Noh implosion at 30^2 per side to t = 0.6: the shocked plateau near 16 and the
     shock near r = t/3 = 0.2 (its half-height point sits about a smoothing length ahead at
-    this size: +26 %, +12 % at 50^2; a shock at speed 1/2 would be +50 %); the open boundary
+    this size: +22 %, +11 % at 50^2; a shock at speed 1/2 would be +50 %); the open boundary
     loses no mass, momentum stays zero."""
     res = jaxsph.run("noh", dim=2, n=30)
     m = res.summary["metrics"]
     assert 0.0 < m["shock_radius"] / 0.2 - 1.0 < 0.35, m
-    assert 9.5 < m["plateau_density"] < 18.0, m  # 11.0 at 30^2, 13.5 at 50^2
+    assert 9.5 < m["plateau_density"] < 18.0, m  # 12.1 at 30^2, 13.8 at 50^2
     assert m["plateau_density_exact"] == pytest.approx(16.0)
-    assert m["l1_rel_rho"] < 0.6, m  # 0.49 at 30^2, 0.28 at 50^2
+    assert m["l1_rel_rho"] < 0.6, m  # 0.42 at 30^2, 0.26 at 50^2
     f0, f1 = res.frames[0], res.frames[-1]
     assert np.sum(f1["mass"]) == pytest.approx(np.sum(f0["mass"]), rel=1e-14)
     scale = float(np.sum(f0["mass"] * np.linalg.norm(f0["velocity"], axis=1)))
@@ -147,3 +147,17 @@ def test_blast_wave_between_walls_against_the_reference():
     f0, f1 = res.frames[0], res.frames[-1]
     de = abs(total_energy(f1) - total_energy(f0)) / total_energy(f0)
     assert de < 2e-3, de
+
+
+def test_scene_viscosity_defaults_apply_and_yield_to_the_user():
+    """Sedov runs at alpha 0.75 and Noh at beta 1 by default (each measured better there,
+    see the scenes); a user's value wins, and other scenes keep the engine's (1, 2)."""
+    from jaxsph.scenes.base import make_scene
+
+    assert float(make_scene("sedov", n=16).params.alpha) == 0.75
+    assert float(make_scene("sedov", n=16).params.beta) == 2.0
+    assert float(make_scene("noh", n=16).params.beta) == 1.0
+    assert float(make_scene("noh", n=16, beta=2.0).params.beta) == 2.0
+    assert float(make_scene("sedov", n=16, alpha=1.0).params.alpha) == 1.0
+    sod = make_scene("sod")
+    assert (float(sod.params.alpha), float(sod.params.beta)) == (1.0, 2.0)

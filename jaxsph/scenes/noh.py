@@ -12,6 +12,9 @@ Figures: L1(rho) relative to the exact density over r < 0.4
 (``sum |rho - rho_exact| / sum rho_exact``), the shock radius (where the binned density
 falls through half-way between its plateau and the exact pre-shock density) against
 ``t / 3``, and the plateau (median density over 0.25 r_s < r < 0.75 r_s).
+
+Viscosity: alpha 1 and beta 1 by default (beta 2 elsewhere): measured, the smaller
+quadratic term gives the lower error at every size of the convergence study.
 """
 
 from __future__ import annotations
@@ -103,4 +106,9 @@ NOH = register(SceneSpec(
     # list less often (measured on the 64^2 Sedov: 62 s against 122 s at the default 0.1).
     # blast: the list is sized for the blast's growth when its hot region first appears.
     run_defaults=dict(skin=0.3, blast=True),
+    # beta = 1: the quadratic viscosity at half its usual 2 (alpha stays 1) sharpens the
+    # infinite-Mach shock without letting the streams through; measured L1rel(rho) at 50^2
+    # 0.257 against 0.278, at 100^2 0.124 against 0.134 (alpha = beta = 0.5: 0.229 at 50^2,
+    # but 0.186 at 100^2, noisy).
+    param_defaults=dict(beta=1.0),
 ))

@@ -14,6 +14,9 @@ exact one, L1(rho) relative to the exact density over r < 1.2 R
 (``sum |rho - rho_exact| / sum rho_exact``) and the peak of the binned density against
 the exact post-shock ``rho0 (gamma + 1) / (gamma - 1)``.
 
+Viscosity: alpha 0.75 and beta 2 by default (measured: the lower alpha keeps the peak
+sharper, and the gain grows with resolution; see the scene's registration).
+
 Initial conditions: a lattice (``ic="lattice"``) or a relaxed glass (``ic="glass"``, see
 :mod:`jaxsph.scenes.glass`), which removes the lattice's preferred directions.
 """
@@ -110,4 +113,8 @@ SEDOV = register(SceneSpec(
     # list less often (measured on the 64^2 Sedov: 62 s against 122 s at the default 0.1).
     # blast: the list is sized for the blast's growth when its hot region first appears.
     run_defaults=dict(skin=0.3, blast=True),
+    # alpha = 0.75 (beta stays 2): measured L1rel(rho) 0.298 / 0.265 / 0.215 / 0.147 at
+    # 32 / 48 / 64 / 104 per side, against 0.294 / 0.262 / 0.217 / 0.160 with alpha = 1;
+    # alpha = 0.5 does no better at 104 (0.146) and worse below (0.283 at 48, 0.229 at 64).
+    param_defaults=dict(alpha=0.75),
 ))
