@@ -107,8 +107,9 @@ NOH = register(SceneSpec(
     # blast: the list is sized for the blast's growth when its hot region first appears.
     run_defaults=dict(skin=0.3, blast=True),
     # beta = 1: the quadratic viscosity at half its usual 2 (alpha stays 1) sharpens the
-    # infinite-Mach shock without letting the streams through; measured L1rel(rho) at 50^2
-    # 0.257 against 0.278, at 100^2 0.124 against 0.134 (alpha = beta = 0.5: 0.229 at 50^2,
-    # but 0.186 at 100^2, noisy).
+    # infinite-Mach shock (the plateau rises, the shock stays where it was: no streams pass
+    # through); measured L1rel(rho) 0.420 / 0.312 / 0.257 / 0.124 at 30 / 40 / 50 / 100 per
+    # side, against 0.488 / 0.353 / 0.278 / 0.134 at beta 2 (alpha = beta = 0.5: 0.229 at
+    # 50^2, but 0.186 at 100^2, noisy). Measured in 2-D; 3-D runs the same values.
     param_defaults=dict(beta=1.0),
 ))

@@ -116,5 +116,6 @@ SEDOV = register(SceneSpec(
     # alpha = 0.75 (beta stays 2): measured L1rel(rho) 0.298 / 0.265 / 0.215 / 0.147 at
     # 32 / 48 / 64 / 104 per side, against 0.294 / 0.262 / 0.217 / 0.160 with alpha = 1;
     # alpha = 0.5 does no better at 104 (0.146) and worse below (0.283 at 48, 0.229 at 64).
+    # Measured in 2-D; 3-D runs the same value.
     param_defaults=dict(alpha=0.75),
 ))
