@@ -39,6 +39,10 @@ STUDIES = [
      "metrics.l1_v", "L1(v_x) after one period", {}),
     ("sound_wave 2-D", "sound_wave", {"dim": 2}, [16, 32, 64, 128], [16, 32], "metrics.l1_v",
      "L1(v_x) after one period (M6)", {}),
+    # The joint limit: with a kernel twice as wide (about 160 neighbours) the fixed error of
+    # the lattice sums falls below the resolution's own, and the order comes back.
+    ("sound_wave 2-D wide", "sound_wave", {"dim": 2, "eta_h": 2.4}, [32, 64, 128, 256],
+     [32, 64], "metrics.l1_v", "L1(v_x) after one period (M6, h = 2.4 dx)", {}),
     ("sound_wave 2-D M4", "sound_wave", {"dim": 2, "kernel": "m4"}, [16, 32, 64], [16, 32],
      "metrics.l1_v", "L1(v_x) after one period (M4)", {}),
     ("sound_wave 3-D", "sound_wave", {"dim": 3}, [16, 32, 64], [16, 32], "metrics.l1_v",

@@ -57,6 +57,19 @@ def test_sound_wave_travels_in_2d_and_3d(dim):
     _conserves(res, energy_tol=1e-10, momentum_tol=1e-10)
 
 
+def test_sound_wave_2d_with_a_wide_kernel_converges_at_second_order():
+    """At h = 1.2 dx the 2-D wave's error levels off (a fixed phase error from the lattice
+    sums: 4.7e-7 at 128, 4.0e-7 at 256); at h = 2.4 dx that error is below the resolution's
+    own and the error falls as dx^2 (measured orders 1.76 / 1.95 / 2.03 from 32 to 256)."""
+    ns, errs = [64, 128], []
+    for n in ns:
+        res = jaxsph.run("sound_wave", dim=2, n=n, eta_h=2.4)
+        errs.append(res.summary["metrics"]["l1_v"])
+    order = observed_order(ns, errs)
+    assert order > 1.8, (errs, order)
+    _conserves(res, energy_tol=1e-10, momentum_tol=1e-10)
+
+
 def test_sedov_2d_shock_radius_and_profile():
     """A 32^2 blast: the shock within 6 % of the similarity radius (with R = xi0
     (E t^2 / rho0)^(1/4), xi0 = 1.15379 for gamma 5/3 in 2-D), the density behind it within

@@ -14,6 +14,9 @@ lattice at a fixed h / dx, the multi-dimensional kernel sums give the SPH sound 
 error that does not shrink with resolution, so the L1 error levels off instead of falling at
 second order: measured here after one period, M4 (h = 1.2 dx) levels off at about 9 % (2-D)
 and 6 % (3-D) of the amplitude, M6 at a few tenths of a per cent (benchmarks/accuracy.py).
+The error is a phase error (the SPH sound speed is about 1e-3 slow with M6 at h = 1.2 dx in
+2-D); with twice the width (``eta_h=2.4``, about 160 neighbours in 2-D) it falls below the
+resolution's own error and the order is 2 again (the "2-D wide" study).
 
 The reference is the linear solution ``delta(x - c t)``; after a whole number of periods it
 is the initial wave. The headline figure is L1(v_x) over all particles, also relative to the
