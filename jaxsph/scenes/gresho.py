@@ -14,7 +14,11 @@ and the pressure that balances it,
 exact solution is the initial state at all times. Figures: L1(v_phi) over r < 0.5 (mean
 over the particles there) and the kinetic energy kept at ``t_end``. The viscosity of a
 shear flow is pure error, so the scene turns the Balsara switch on by default; it uses the
-M6 quintic, whose smoother sampling halves the error of the M4 spline.
+M6 quintic, whose smoother sampling halves the error of the M4 spline, at twice the usual
+width (``eta_h = 2.4``, about 160 neighbours). The error here is not the viscosity (with it
+off the peak of v_phi sags as much): it is momentum carried across the vortex by the
+particles' noise, which a wider kernel averages down (L1(v_phi) at 64^2: 0.054 at
+h = 1.2 dx, 0.039 at 2.0 dx, 0.033 at 2.4 dx; at 100^2 0.037 / 0.031 / 0.024).
 """
 
 from __future__ import annotations
@@ -87,9 +91,11 @@ GRESHO = register(SceneSpec(
     name="gresho",
     description="Gresho-Chan vortex (2-D, periodic [-0.5, 0.5)^2): stationary; L1 of v_phi",
     builder=build_gresho,
-    defaults=dict(n=64, p0=5.0, gamma=5.0 / 3.0, t_end=1.0, ic="lattice", seed=0),
+    defaults=dict(n=48, p0=5.0, gamma=5.0 / 3.0, t_end=1.0, ic="lattice", seed=0),
     docs=dict(n="particles per side", p0="background pressure", gamma="adiabatic index",
               t_end="end time", ic="lattice or glass", seed="seed of the glass"),
-    # M6 halves the error of M4 here (L1(v_phi) 0.054 against 0.110 at 64^2, t = 1).
-    physics_defaults=dict(viscosity_switch="balsara", kernel="m6"),
+    # M6 halves the error of M4 here (L1(v_phi) 0.054 against 0.110 at 64^2, t = 1), and
+    # twice its usual width takes a further 40 % off (0.033; 54 s at 64^2, so the command
+    # line's default is 48^2).
+    physics_defaults=dict(viscosity_switch="balsara", kernel="m6", eta_h=2.4),
 ))
