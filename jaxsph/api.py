@@ -20,7 +20,7 @@ from .scenes import SCENES, Scene, make_scene
 from .scenes.base import _coerce
 
 RUN_OPTIONS = ("fixed_dt", "chunk_steps", "max_steps", "dt_min", "capacity_multiplier",
-               "cutoff_margin", "skin", "neighbor_method", "blast")
+               "cutoff_margin", "skin", "neighbor_method", "blast", "compact")
 
 
 @dataclass
@@ -132,7 +132,8 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
         **overrides: scene parameters, physics options (kernel, formulation, eta_h, ...),
             ``alpha``/``beta``, and run options ``fixed_dt``, ``chunk_steps``, ``max_steps``,
             ``dt_min``, ``capacity_multiplier``, ``cutoff_margin``, ``skin``,
-            ``neighbor_method``, ``blast`` (see :class:`~jaxsph.neighbors.NeighborSettings`).
+            ``neighbor_method``, ``blast``, ``compact`` (see
+            :class:`~jaxsph.neighbors.NeighborSettings`).
 
     Raises:
         ValueError: bad input, before anything compiles.
@@ -166,6 +167,7 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
                                base.cutoff_margin),
             skin=_num("skin", run_kw.get("skin"), float, base.skin),
             method=run_kw.get("neighbor_method", base.method),
+            compact=run_kw.get("compact", base.compact),
             blast=bool(_coerce("blast", run_kw.get("blast", base.blast), base.blast)))
     fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
     chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)

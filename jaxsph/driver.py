@@ -145,11 +145,12 @@ def make_observer(physics: Physics, search: NeighborSearch) -> Callable:
 @partial(jax.jit, static_argnums=(2, 3, 4))
 def _converge_h(particles: Particles, nbrs: NeighborList, physics: Physics,
                 search: NeighborSearch, iterations: int = 50):
-    """Solve the initial h to tolerance (the scene's h is only a guess): ``(h, residual)``."""
-    blocks, _ = make_pairs(particles.position, nbrs, search)
+    """Solve the initial h to tolerance (the scene's h is only a guess): ``(h, residual,
+    overflow bits of the pair blocks)``."""
+    blocks, bits = make_pairs(particles.position, nbrs, search)
     h, _, _, res = solve_smoothing_length(blocks, particles.mass, particles.smoothing_length,
                                           physics, iterations=iterations)
-    return h, res
+    return h, res, bits
 
 
 def prepare(particles: Particles, params: Params, physics: Physics,
@@ -168,7 +169,11 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     if not physics.adaptive_h:
         return particles, search, nbrs
     for _ in range(20):
-        h, res = _converge_h(particles, nbrs, physics, search)
+        h, res, bits = _converge_h(particles, nbrs, physics, search)
+        if int(bits):  # a pair block was full: its pairs were cut short, so h is not valid
+            search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
+                                    settings, previous=search, grow=int(bits))
+            continue
         if not np.isfinite(float(res)):
             raise ValueError("the initial smoothing-length solve gave a non-finite value; "
                              "check masses and positions")

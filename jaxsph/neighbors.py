@@ -43,6 +43,14 @@ the host to minimise ``n K + M K2`` for the pair counts seen, and every capacity
 up to a few sizes (``2^k * {1, 1.25, 1.5, 1.75}``) so that a re-allocation mostly reuses a
 compiled step.
 
+The list holds more than the physics needs: its skin, the margins of growing h and the
+blocks' padding (a blast's list holds three to five slots per pair inside a support). Where
+the slots exceed twice what the pairs inside their own supports need (``compact``), the
+physics passes instead run on those pairs alone, compacted into one flat block at every
+CALCFORCE (:func:`jaxsph.pairs.compact_block`; its size ``search.compact`` is chosen here and
+grows, like the other buffers, when it fills). Smooth flows keep the dense blocks, which are
+faster where rows are long and evenly filled.
+
 Axes follow the boundaries of :mod:`jaxsph.boundary`: periodic axes wrap (minimum image);
 open and wall axes use a grid over the particles' bounding box. Positions that leave that box
 are still found (jax-md hashes cell indices modulo the grid, so neighbours stay in adjacent
@@ -74,6 +82,7 @@ SLOTS_FULL = 1  # a row has more pairs than K + K2
 CELLS_FULL = 2  # a cell holds more particles than its capacity
 LARGE_FULL = 4  # more large-reach particles than the large set holds
 EXTRA_FULL = 16  # more rows than M need slots beyond K
+COMPACT_FULL_BIT = 32  # (COMPACT_FULL of jaxsph.pairs, raised there)
 
 
 def round_capacity(x: float, minimum: int = 4) -> int:
@@ -103,6 +112,11 @@ class NeighborSettings:
             sweeps up crowds the cells): when particles first reach past a cell, every
             buffer is sized for what follows at once, not grown step by step (each
             re-allocation costs a compilation). The blast scenes set it.
+        compact: "auto", "on" or "off": whether the physics passes run on the listed pairs
+            compacted, at every CALCFORCE, to those within their own supports (see
+            :func:`jaxsph.pairs.compact_block`). "auto" compacts where the list's slots are
+            more than ``COMPACT_WHEN`` times the compacted pairs' buffer (a flow with a wide
+            range of h, or a list padded for a few long rows).
 
     The defaults (margin 1.05, skin 0.1) were measured on the 32^3 box of
     ``benchmarks/bench_box3d.py``.
@@ -113,6 +127,7 @@ class NeighborSettings:
     skin: float = 0.1
     method: str = "auto"
     blast: bool = False
+    compact: str = "auto"
 
     def __post_init__(self):
         if not self.capacity_multiplier >= 1.0:
@@ -123,6 +138,8 @@ class NeighborSettings:
             raise ValueError(f"skin must be >= 0, got {self.skin}")
         if self.method not in ("auto", "cell", "brute"):
             raise ValueError(f"method must be 'auto', 'cell' or 'brute', got {self.method!r}")
+        if self.compact not in ("auto", "on", "off"):
+            raise ValueError(f"compact must be 'auto', 'on' or 'off', got {self.compact!r}")
 
 
 def make_space(physics: Physics):
@@ -213,6 +230,8 @@ class NeighborSearch:
             and its rows search (2 s + 1)^dim cells (s = 0: all particles). Empty: none.
         transposed: entries for the pairs that large rows give to lower levels' rows.
         ghost_capacity: per wall image, rows of near-wall particles (see :mod:`jaxsph.pairs`).
+        compact: pairs of the compacted block the physics passes run on (0: none; they run
+            on the list's blocks).
     """
 
     physics: Physics
@@ -224,6 +243,7 @@ class NeighborSearch:
     large: tuple[tuple[int, int], ...] = ()
     transposed: int = 0
     ghost_capacity: tuple[int, ...] = field(default=())
+    compact: int = 0
 
     @property
     def large_capacity(self) -> int:
@@ -700,6 +720,29 @@ def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
     return a[inside], b[inside]
 
 
+def _host_compact_count(physics: Physics, pos: np.ndarray, h: np.ndarray, margin: float,
+                        a: np.ndarray, b: np.ndarray) -> int:
+    """Host: how many of the pairs ``(a, b)`` lie within ``max(c_a, c_b)``, ``c = support *
+    margin * h`` (what :func:`jaxsph.pairs.compact_block` keeps of a fresh list)."""
+    d = np.asarray(pos, np.float64)[a] - np.asarray(pos, np.float64)[b]
+    for k in range(physics.dim):  # the minimum image on periodic axes
+        if physics.boundary[k][0] == "periodic":
+            L = float(physics.box[k])
+            d[:, k] = np.mod(d[:, k] + 0.5 * L, L) - 0.5 * L
+    c = physics.kernel_obj.support * margin * np.asarray(h, np.float64)
+    lim = np.maximum(c[a], c[b])
+    return int(np.sum(np.sum(d * d, axis=1) < lim * lim))
+
+
+# "auto" compacts the pairs for the physics passes where the list's slots exceed the
+# compacted buffer by this factor. Measured here (2-D, f64, CALCFORCE on one state): the
+# compaction costs about a quarter of a dense pass over the list's slots, and a flat pass
+# over short rows (Sedov's ~20 pairs) about what a dense pass costs at twice the slots;
+# Sedov 104^2 at a ratio of 2.1 ran in the same time either way, Gresho 48^2 (~160 pairs a
+# row) at 1.4 took 58 s compacted against 39 s.
+COMPACT_WHEN = 2.0
+
+
 def _host_list(search: NeighborSearch, a: np.ndarray, b: np.ndarray, n: int):
     """Host: ``(idx, extra_rows, extra_idx, counts)`` of the pairs ``(a, b)`` (sorted by a)
     in the layout of ``search``."""
@@ -760,7 +803,8 @@ def allocate(physics: Physics, position: Array, h: Array,
             and each full one (bits in ``grow``) at least triples, so that a retried chunk
             cannot fail the same way and the buffers do not oscillate.
         grow: overflow bits of the list being replaced (``SLOTS_FULL``, ``CELLS_FULL``,
-            ``LARGE_FULL``, ``EXTRA_FULL`` and ``GHOSTS_FULL`` of :mod:`jaxsph.pairs`).
+            ``LARGE_FULL``, ``EXTRA_FULL``, and ``GHOSTS_FULL`` and ``COMPACT_FULL`` of
+            :mod:`jaxsph.pairs`).
         margin: the h margin (default ``settings.cutoff_margin``).
         also: further ``(position, h)`` states every capacity must hold (the driver passes
             the state where a chunk overflowed).
@@ -886,6 +930,16 @@ def allocate(physics: Physics, position: Array, h: Array,
         prev_t = previous.transposed if keep else 0
         t_need = max(given * mult, search.large_capacity * K / 2)
         search = replace(search, transposed=settle(t_need, prev_t, LARGE_FULL))
+    if settings.compact != "off":
+        inside = max(_host_compact_count(physics, p, q, margin, a, b)
+                     for (p, q), (a, b) in zip(states, pairs, strict=True))
+        prev_c = previous.compact if keep else 0
+        # A total over all pairs changes smoothly: it grows by half when full, by 15 % ahead.
+        size = (settle(inside * mult + 4, prev_c, COMPACT_FULL_BIT, 1.5, 1.15) if prev_c
+                else round_capacity(inside * mult + 4))
+        slots = n * search.capacity + search.extra_rows * search.extra_capacity
+        if settings.compact == "on" or prev_c or slots > COMPACT_WHEN * size:
+            search = replace(search, compact=int(size))
     pos_j, h_j = jnp.asarray(position), jnp.asarray(h)
     lists = [_host_list(search, a, b, n) for a, b in pairs]
     idx, extra_rows, extra_idx, counts = lists[0]
@@ -942,7 +996,11 @@ def list_stats(search: NeighborSearch, nbrs: NeighborList, h: Array) -> dict:
         real = np.bincount(a[inside], minlength=n)
     listed = np.array([r.size for r in rows])
     slots = search.capacity + search.extra_rows * search.extra_capacity / n
-    return {"slots": float(slots), "capacity": search.capacity,
+    # The physics passes run on the compacted block where there is one.
+    force = search.compact / n if search.compact else slots
+    return {"slots": float(slots), "force_slots": float(force),
+            "force_slots_over_real": float(force / max(real.mean(), 1)),
+            "compact": search.compact, "capacity": search.capacity,
             "extra_rows": search.extra_rows, "extra_capacity": search.extra_capacity,
             "listed_mean": float(listed.mean()), "real_mean": float(real.mean()),
             "real_max": int(real.max()), "slots_over_real": float(slots / max(real.mean(), 1)),

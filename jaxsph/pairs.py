@@ -29,14 +29,16 @@ force exactly antisymmetric.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
 from .boundary import wall_images
-from .neighbors import NeighborList, NeighborSearch, make_space
+from .neighbors import COMPACT_FULL_BIT, NeighborList, NeighborSearch, make_space
 
 GHOSTS_FULL = 8  # more near-wall particles than a ghost block holds
+COMPACT_FULL = COMPACT_FULL_BIT  # more pairs within their supports than the compacted block holds
 
 
 class PairBlock(eqx.Module):
@@ -84,6 +86,21 @@ class PairBlock(eqx.Module):
         if self.rows is None:
             return total + per_row
         return total.at[self.rows].add(per_row, mode="drop")
+
+    def scatter_many(self, totals: tuple, per_rows: tuple) -> tuple:
+        """:meth:`scatter` of several quantities (``[n]`` or ``[n, k]`` each) in one scatter
+        (on the CPU a scatter of ``[R, k]`` costs about what one of ``[R]`` does)."""
+        if self.rows is None or len(totals) == 1:
+            return tuple(self.scatter(t, v) for t, v in zip(totals, per_rows, strict=True))
+        cols = [v.reshape(v.shape[0], -1) for v in per_rows]
+        summed = jnp.zeros((totals[0].shape[0], sum(c.shape[1] for c in cols)),
+                           cols[0].dtype).at[self.rows].add(jnp.concatenate(cols, axis=1),
+                                                            mode="drop")
+        out, at = [], 0
+        for t, c in zip(totals, cols, strict=True):
+            out.append(t + summed[:, at:at + c.shape[1]].reshape(t.shape))
+            at += c.shape[1]
+        return tuple(out)
 
 
 def safe_norm(dr: Array) -> Array:
@@ -187,15 +204,82 @@ def ghost_block(position: Array, nbrs: NeighborList,
                      mask=mask, flip=flip), overflow
 
 
+def first_true(mask: Array, size: int) -> Array:
+    """``[size]`` the indices where the 1-D ``mask`` is True, in order, then
+    ``mask.shape[0]`` (``jnp.nonzero(mask, size=size)`` with that fill, by a running count
+    and one scatter: measured on the CPU three times faster)."""
+    S = mask.shape[0]
+    at = jnp.cumsum(mask, dtype=jnp.int32) - 1
+    slot = jnp.where(mask & (at < size), at, size)
+    return jnp.full(size + 1, S, jnp.int32).at[slot].set(
+        jnp.arange(S, dtype=jnp.int32), mode="drop")[:size]
+
+
+def compact_reach(search: NeighborSearch, nbrs: NeighborList) -> Array:
+    """``[n]`` the reach a compacted pair must lie within: ``support * m_a * h_a`` at the
+    list's build (no skin), which bounds each support until the integrator flags an h that
+    outgrew its margin (``H_BEYOND_LIST``)."""
+    return jax.lax.stop_gradient(search.physics.kernel_obj.support * nbrs.margin * nbrs.h)
+
+
+def compact_block(position: Array, nbrs: NeighborList,
+                  search: NeighborSearch) -> tuple[PairBlock, Array]:
+    """``(block, overflow)``: the listed pairs that lie within their own supports now, as
+    one flat block of ``search.compact`` pairs (rows ``a [P]``, one neighbour each).
+
+    The list holds every pair that may enter a support before the next build (its skin, the
+    room for h to grow, and each block's padding), often two to four times the pairs inside
+    one. The physics passes are the costly part of a step, so they run on these pairs only:
+    ``r_ab < max(c_a, c_b)``, ``c`` from :func:`compact_reach`, taken at every CALCFORCE from
+    the current positions. More such pairs than ``search.compact`` raise ``COMPACT_FULL``.
+    """
+    n = position.shape[0]
+    displacement, _ = make_space(search.physics)
+    K = nbrs.idx.shape[1]
+    rows = [jnp.arange(n * K, dtype=jnp.int32) // K]
+    cols = [nbrs.idx.reshape(-1)]
+    if nbrs.extra_rows.shape[0]:
+        K2 = nbrs.extra_idx.shape[1]
+        rows.append(jnp.repeat(nbrs.extra_rows, K2))
+        cols.append(nbrs.extra_idx.reshape(-1))
+    rows = jnp.concatenate(rows).astype(jnp.int32)
+    cols = jnp.concatenate(cols).astype(jnp.int32)
+    # Which slots to keep (no gradient: an integer choice) ...
+    x = jax.lax.stop_gradient(position)
+    reach = compact_reach(search, nbrs)
+    ok = (rows < n) & (cols < n)
+    rc, cc = jnp.where(rows < n, rows, 0), jnp.where(cols < n, cols, 0)
+    d = displacement(x[rc], x[cc])
+    lim = jnp.maximum(reach[rc], reach[cc])
+    inside = ok & (jnp.sum(d * d, axis=-1) < lim * lim)
+    size = search.compact
+    overflow = jnp.where(jnp.sum(inside) > size, COMPACT_FULL, 0).astype(jnp.int32)
+    sel = first_true(inside, size)
+    pad = jnp.full(1, n, jnp.int32)
+    a = jnp.concatenate([rows, pad])[sel]
+    b = jnp.concatenate([cols, pad])[sel]
+    # ... and their geometry from the positions, so that a gradient's intermediates are
+    # those of the kept pairs only.
+    return pair_geometry(position, b[:, None], displacement, rows=a), overflow
+
+
 def make_pairs(position: Array, nbrs: NeighborList,
                search: NeighborSearch) -> tuple[tuple[PairBlock, ...], Array]:
-    """``(blocks, overflow bits)``: the real blocks (every row's first K neighbours, then the
-    long rows' further ones), then the ghost block of the walls."""
+    """``(blocks, overflow bits)``: the real pairs (the compacted block where
+    ``search.compact`` is set; otherwise every row's first K neighbours, then the long rows'
+    further ones), then the ghost block of the walls."""
     displacement, _ = make_space(search.physics)
-    blocks = [pair_geometry(position, nbrs.idx, displacement)]
-    if nbrs.extra_rows.shape[0]:
-        blocks.append(pair_geometry(position, nbrs.extra_idx, displacement, nbrs.extra_rows))
-    ghosts, overflow = ghost_block(position, nbrs, search)
+    overflow = jnp.asarray(0, jnp.int32)
+    if search.compact:
+        blk, overflow = compact_block(position, nbrs, search)
+        blocks = [blk]
+    else:
+        blocks = [pair_geometry(position, nbrs.idx, displacement)]
+        if nbrs.extra_rows.shape[0]:
+            blocks.append(pair_geometry(position, nbrs.extra_idx, displacement,
+                                        nbrs.extra_rows))
+    ghosts, ghost_bits = ghost_block(position, nbrs, search)
+    overflow = overflow | ghost_bits
     if ghosts is not None:
         blocks.append(ghosts)
     return tuple(blocks), overflow

@@ -149,6 +149,8 @@ def test_bad_run_options():
         jaxsph.run("sod", precision="f16")
     with pytest.raises(ValueError, match="capacity_multiplier must be >= 1"):
         jaxsph.run("sod", capacity_multiplier=0.5)
+    with pytest.raises(ValueError, match="compact must be 'auto', 'on' or 'off', got 'yes'"):
+        jaxsph.run("sod", compact="yes")
 
 
 def test_a_bad_blast_flag_is_refused():

@@ -265,3 +265,107 @@ def test_a_blast_is_sized_at_its_onset():
     assert blast.extra_rows * blast.extra_capacity > 4 * calm.extra_rows * calm.extra_capacity
     assert blast.extra_capacity >= 4 * blast.capacity > calm.extra_capacity
     assert blast.grid.capacity >= 2 * calm.grid.capacity
+
+
+def _varied_state(dim, boundary, n, seed):
+    rng = np.random.default_rng(seed)
+    box = np.array([1.0, 0.8, 0.9][:dim])
+    pos = rng.uniform(0.02, 0.98, (n, dim)) * box
+    base, spread = {2: (0.025, 4.0), 3: (0.05, 2.5)}[dim]
+    h = base * rng.uniform(1.0, 1.3, n)
+    few = rng.uniform(0, 1, n) < 0.05
+    h[few] *= spread ** rng.uniform(0, 1, few.sum())  # a wide range of h, as in a blast
+    return Physics(dim=dim, box=tuple(box), boundary=boundary), pos, h, box, rng
+
+
+@pytest.mark.parametrize("dim,boundary", [(2, "periodic"), (2, (("wall", "wall"), "open")),
+                                          (3, "periodic")])
+def test_compacted_pairs_are_the_listed_pairs_inside_their_supports(dim, boundary):
+    """The compacted block holds exactly the listed pairs with r < max(c_a, c_b), c the
+    support times the margin times h at the build (numpy, written out), and so every pair
+    inside a support at any h the margin allows; too small a block raises COMPACT_FULL."""
+    from dataclasses import replace
+
+    from jaxsph.pairs import COMPACT_FULL, compact_block
+
+    physics, pos, h, box, rng = _varied_state(dim, boundary, {2: 900, 3: 1200}[dim], 11 + dim)
+    periodic = [b[0] == "periodic" for b in physics.boundary]
+    search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h),
+                            NeighborSettings(method="cell", compact="on"))
+    assert search.compact > 0
+    moved = pos + rng.normal(0, 0.02 * 0.1 * REACH * h.min(), pos.shape)  # within the skin
+    moved = np.where(periodic, np.mod(moved, box), moved)
+    nb = jax.jit(search.update)(jnp.asarray(moved), jnp.asarray(h), nbrs)
+    blk, bits = jax.jit(lambda x, nb: compact_block(x, nb, search))(jnp.asarray(moved), nb)
+    assert int(bits) == 0 and int(nb.overflow) == 0
+    rows, cols, mask = (np.asarray(v) for v in (blk.rows, blk.idx[:, 0], blk.mask[:, 0]))
+    got = set(zip(rows[mask].tolist(), cols[mask].tolist(), strict=True))
+    assert len(got) == int(mask.sum())  # no pair twice
+    c = 2.0 * np.asarray(nb.margin) * np.asarray(nb.h)  # M4 support 2
+    d = _min_image(moved[:, None, :] - moved[None, :, :], box, periodic)
+    r = np.sqrt((d**2).sum(-1))
+    inside = {(a, b) for a, b in zip(*np.nonzero(r < np.maximum(c[:, None], c[None, :])),
+                                     strict=True) if a != b}
+    listed = _list_pairs(nb)
+    assert got == inside & listed
+    # Every pair inside a support at h up to the margin is there.
+    h_top = np.asarray(nb.margin) * np.asarray(nb.h) * 0.999
+    needed = _brute_pairs(moved, 2.0 * np.maximum(h_top[:, None], h_top[None, :]), box,
+                          periodic)
+    assert needed <= got
+    assert len(got) < 0.9 * len(listed)  # the skin's pairs are left out (1.1^-2 in 2-D)
+    # The geometry of the block is that of its pairs.
+    dr = np.asarray(blk.dr)[mask]
+    want = _min_image(moved[rows[mask]] - moved[cols[mask]], box, periodic)
+    np.testing.assert_allclose(dr[:, 0, :] if dr.ndim == 3 else dr, want, atol=1e-12)
+    small = replace(search, compact=len(got) - 1)
+    _, bits = jax.jit(lambda x, nb: compact_block(x, nb, small))(jnp.asarray(moved), nb)
+    assert int(bits) & COMPACT_FULL
+
+
+@pytest.mark.parametrize("boundary", ["periodic", (("wall", "wall"), ("wall", "open"))])
+def test_compacted_physics_equals_the_list_blocks(boundary):
+    """CALCFORCE on the compacted pairs gives the derivatives of the list's own blocks
+    (a wide range of h, walls with their ghosts) to rounding, and so do their gradients."""
+    from dataclasses import replace
+
+    from jaxsph.physics.forces import calcforce
+    from jaxsph.state import Params
+
+    physics, pos, h, box, rng = _varied_state(2, boundary, 900, 5)
+    physics = physics.replace(viscosity_switch="balsara")
+    n = pos.shape[0]
+    m = jnp.asarray(rng.uniform(0.9, 1.1, n) * (h / h.mean()) ** 2 * 1e-3)
+    settings = NeighborSettings(method="cell", compact="on", cutoff_margin=1.5)
+    # h that solves its density relation, so that the solve inside stays within the margin
+    search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h), settings)
+    h = np.asarray(compute_density(make_pairs(jnp.asarray(pos), nbrs, search)[0], m,
+                                   jnp.asarray(h), physics).smoothing_length)
+    search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h), settings)
+    plain = replace(search, compact=0)
+    v = jnp.asarray(rng.normal(0, 0.3, (n, 2)))
+    e = jnp.asarray(rng.uniform(1.0, 2.0, n))
+    params = Params.create(alpha=1.0, beta=2.0)
+    x = jnp.asarray(pos)
+
+    def derivs(s, params):
+        return calcforce(x, v, e, m, jnp.asarray(h), nbrs, params, physics, s)
+
+    a, b = jax.jit(derivs, static_argnums=0)(search, params), jax.jit(
+        derivs, static_argnums=0)(plain, params)
+    assert int(a.overflow) == 0 and int(b.overflow) == 0
+    assert np.all(np.asarray(b.smoothing_length) < np.asarray(nbrs.margin) * h)
+    for f in ("accel", "dedt", "density", "smoothing_length", "dt"):
+        want = np.asarray(getattr(b, f))
+        np.testing.assert_allclose(np.asarray(getattr(a, f)), want, rtol=1e-11,
+                                   atol=1e-11 * np.max(np.abs(want)), err_msg=f)
+
+    def loss(s, params):
+        d = derivs(s, params)
+        return jnp.sum(d.accel ** 2) + jnp.sum(d.dedt)
+
+    grad = jax.jit(jax.grad(loss, argnums=1), static_argnums=0)
+    ga, gb = grad(search, params), grad(plain, params)
+    for k in ("alpha", "beta"):
+        assert float(getattr(gb, k)) != 0.0
+        assert float(getattr(ga, k)) == pytest.approx(float(getattr(gb, k)), rel=1e-10)

@@ -1,5 +1,7 @@
 """A neighbour overflow forced mid-run is recovered, with the result of a large list."""
 
+from dataclasses import replace
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -19,6 +21,14 @@ def _converging_flow(n=16):
     p = jaxsph.Particles(jnp.asarray(pos), jnp.asarray(v), jnp.full(count, 1.5),
                          jnp.full(count, dx * dx), jnp.full(count, 1.2 * dx))
     return p, physics
+
+
+def _assert_same_final(a, b):
+    """The two runs' final particles agree to 1e-12."""
+    for field in ("position", "velocity", "internal_energy", "smoothing_length"):
+        x = np.asarray(getattr(b.final.particles, field))
+        np.testing.assert_allclose(np.asarray(getattr(a.final.particles, field)), x,
+                                   rtol=1e-12, atol=1e-12 * np.max(np.abs(x)), err_msg=field)
 
 
 def test_forced_overflow_is_recovered_and_matches_a_large_list():
@@ -41,11 +51,7 @@ def test_forced_overflow_is_recovered_and_matches_a_large_list():
     assert roomy.stats.list_builds == int(roomy.nbrs.builds) > 1
     assert tight.stats.list_builds >= int(tight.nbrs.builds) + tight.stats.reallocations
     assert int(tight.final.step) == int(roomy.final.step)
-    a, b = tight.final.particles, roomy.final.particles
-    for field in ("position", "velocity", "internal_energy", "smoothing_length"):
-        x = np.asarray(getattr(b, field))
-        np.testing.assert_allclose(np.asarray(getattr(a, field)), x, rtol=1e-12,
-                                   atol=1e-12 * np.max(np.abs(x)), err_msg=field)
+    _assert_same_final(tight, roomy)
     # The flow really compressed: the densest particle gained neighbours.
     assert float(jnp.max(tight.final.derivs.density)) > 1.3
 
@@ -79,3 +85,42 @@ def test_a_chunk_observes_its_final_state_as_observe_does():
     np.testing.assert_array_equal(np.asarray(s.particles.position),
                                   np.asarray(final.particles.position))
     np.testing.assert_array_equal(np.asarray(s.derivs.accel), np.asarray(final.derivs.accel))
+
+
+def test_a_full_compacted_block_is_recovered_and_matches_the_list_blocks(monkeypatch):
+    """With the physics on compacted pairs sized short (the host's count of them cut to
+    60 %), the block fills in the initial h solve, is re-sized there, and the run ends as
+    one on the list's own blocks does; a block too small mid-run stops its chunk with
+    COMPACT_FULL, which the driver treats as any list overflow."""
+    import jax
+
+    import jaxsph.neighbors as neighbors
+    from jaxsph.integrate import bootstrap, make_chunk
+    from jaxsph.pairs import COMPACT_FULL, compact_block
+
+    count = neighbors._host_compact_count
+    monkeypatch.setattr(neighbors, "_host_compact_count",
+                        lambda *args: int(0.6 * count(*args)))
+    p, physics = _converging_flow()
+    params = jaxsph.Params.create()
+    settings = jaxsph.NeighborSettings(compact="on")
+    p1, first, nbrs = jaxsph.prepare(p, params, physics, settings)
+    assert first.compact >= 1.2 * neighbors.round_capacity(0.6 * 1.25 * 16 * 16 * 20)
+    tight = jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10, neighbor=settings)
+    plain = jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10,
+                                 neighbor=jaxsph.NeighborSettings(compact="off"))
+    assert plain.search.compact == 0 and tight.search.compact > 0
+    assert int(tight.final.step) == int(plain.final.step)
+    _assert_same_final(tight, plain)
+    # Mid-run: the state after a few steps, then a block one pair short of its pairs.
+    state = bootstrap(p1, nbrs, params, physics, first)
+    t_end, dt_min = jnp.asarray(1.0), jnp.asarray(1e-12)
+    state, nb, status, *_ = jax.jit(make_chunk(physics, first, 5))(state, nbrs, params,
+                                                                   t_end, dt_min)
+    assert int(status) == 0
+    blk, bits = compact_block(state.particles.position, nb, first)
+    assert int(bits) == 0
+    short = replace(first, compact=int(np.sum(np.asarray(blk.mask))) - 1)
+    out = jax.jit(make_chunk(physics, short, 5))(state, nb, params, t_end, dt_min)
+    assert int(out[2]) & NEIGHBOR_OVERFLOW and int(out[5]) & COMPACT_FULL
+    assert int(out[0].step) == int(state.step)  # frozen at the step that raised it

@@ -82,6 +82,11 @@ def test_sedov_2d_shock_radius_and_profile():
     assert m["l1_rel_rho"] < 0.4, m
     assert 1.8 < m["peak_density"] < 4.2, m
     _conserves(res, energy_tol=2e-3)
+    # The physics passes run on compacted pairs: at most twice the pairs inside a support
+    # (1.85 here), where the list itself, with its skin and padding, holds over four times.
+    nb = res.summary["neighbors"]
+    assert nb["compact"] > 0 and nb["force_slots_over_real"] <= 2.0, nb
+    assert nb["slots"] > 2.0 * nb["force_slots"], nb
 
 
 @pytest.mark.slow
@@ -116,6 +121,8 @@ def test_noh_2d_plateau_and_shock_position():
     assert np.abs(total_momentum(f1)).max() / scale < 1e-10
     de = abs(total_energy(f1) - total_energy(f0)) / total_energy(f0)
     assert de < 2e-3, de
+    nb = res.summary["neighbors"]  # compacted pairs: 1.40 x the real ones here
+    assert nb["compact"] > 0 and nb["force_slots_over_real"] <= 2.0, nb
 
 
 def test_gresho_vortex_holds_its_rotation():

@@ -51,8 +51,9 @@ def _own_sums(blocks: Blocks, mass: Array, h: Array, kernel: Kernel, dim: int):
     for blk in blocks:
         mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
         ha = blk.gather_rows(h)[:, None]
-        rho = blk.scatter(rho, jnp.sum(mb * kernel.w(blk.r, ha, dim), axis=1))
-        drho_dh = blk.scatter(drho_dh, jnp.sum(mb * kernel.dw_dh(blk.r, ha, dim), axis=1))
+        rho, drho_dh = blk.scatter_many(
+            (rho, drho_dh), (jnp.sum(mb * kernel.w(blk.r, ha, dim), axis=1),
+                             jnp.sum(mb * kernel.dw_dh(blk.r, ha, dim), axis=1)))
     return rho, drho_dh
 
 

@@ -75,14 +75,15 @@ def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array
         mb = jnp.where(blk.mask, mass[j], 0.0)
         grad = blk.dr * kernel.dw_dr_over_r(blk.r, blk.gather_rows(h)[:, None], dim)[..., None]
         v_ba = blk.neighbor_velocity(velocity) - blk.gather_rows(velocity)[:, None, :]
-        div = blk.scatter(div, jnp.sum(mb * jnp.sum(v_ba * grad, axis=-1), axis=1))
+        div_b = jnp.sum(mb * jnp.sum(v_ba * grad, axis=-1), axis=1)
         if dim == 2:
             cross = (v_ba[..., 0] * grad[..., 1] - v_ba[..., 1] * grad[..., 0])[..., None]
         elif dim == 3:
             cross = jnp.cross(v_ba, grad)
         else:
             cross = jnp.zeros(v_ba.shape[:-1] + (1,), h.dtype)
-        curl = blk.scatter(curl, jnp.sum(mb[..., None] * cross, axis=1))
+        div, curl = blk.scatter_many((div, curl),
+                                     (div_b, jnp.sum(mb[..., None] * cross, axis=1)))
     curl_norm = jnp.sqrt(jnp.sum(curl * curl, axis=-1))
     return div / rho, curl_norm / rho
 
@@ -162,8 +163,7 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         for blk in blocks:
             a, de, mu = _block_terms(blk, velocity, mass, h, rho, P, c, dens.omega, params,
                                      physics, switch)
-            accel = blk.scatter(accel, a)
-            dedt = blk.scatter(dedt, de)
+            accel, dedt = blk.scatter_many((accel, dedt), (a, de))
             mu_max = (jnp.maximum(mu_max, mu) if blk.all_rows
                       else mu_max.at[blk.rows].max(mu, mode="drop"))
         return accel, dedt, mu_max
