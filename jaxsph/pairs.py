@@ -14,6 +14,10 @@ is ``d_a + d_b >= |d_a - d_b|``, d the distances to the plane), so every ghost i
 support is the ghost of a listed neighbour of a, or of a itself. The same holds for each
 plane of an edge or corner image.
 
+Where ``search.compact`` is set (flows with a wide range of h; see :mod:`jaxsph.neighbors`),
+the real block is instead :func:`compact_block`: the listed pairs inside their own supports
+(with the margin for h), gathered at every CALCFORCE into one flat block, one pair a row.
+
 Rows of a ghost block: the particles within reach of every wall of the image, reach being
 the largest listing reach (``support * margin * h_b`` at the list's build) over the
 particle and its neighbours. They are gathered into a fixed-size buffer of
@@ -207,7 +211,8 @@ def ghost_block(position: Array, nbrs: NeighborList,
 def first_true(mask: Array, size: int) -> Array:
     """``[size]`` the indices where the 1-D ``mask`` is True, in order, then
     ``mask.shape[0]`` (``jnp.nonzero(mask, size=size)`` with that fill, by a running count
-    and one scatter: measured on the CPU three times faster)."""
+    and one scatter; measured here over the 683k slots of Sedov 104^2's list, 2.7 ms
+    against 13 ms)."""
     S = mask.shape[0]
     at = jnp.cumsum(mask, dtype=jnp.int32) - 1
     slot = jnp.where(mask & (at < size), at, size)
@@ -228,10 +233,10 @@ def compact_block(position: Array, nbrs: NeighborList,
     one flat block of ``search.compact`` pairs (rows ``a [P]``, one neighbour each).
 
     The list holds every pair that may enter a support before the next build (its skin, the
-    room for h to grow, and each block's padding), often two to four times the pairs inside
-    one. The physics passes are the costly part of a step, so they run on these pairs only:
-    ``r_ab < max(c_a, c_b)``, ``c`` from :func:`compact_reach`, taken at every CALCFORCE from
-    the current positions. More such pairs than ``search.compact`` raise ``COMPACT_FULL``.
+    room for h to grow, and each block's padding), on a blast three to five times the pairs
+    inside one. The physics passes then run on these pairs only: ``r_ab < max(c_a, c_b)``,
+    ``c`` from :func:`compact_reach`, taken at every CALCFORCE from the current positions.
+    More such pairs than ``search.compact`` raise ``COMPACT_FULL``.
     """
     n = position.shape[0]
     displacement, _ = make_space(search.physics)
