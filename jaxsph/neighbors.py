@@ -82,7 +82,7 @@ SLOTS_FULL = 1  # a row has more pairs than K + K2
 CELLS_FULL = 2  # a cell holds more particles than its capacity
 LARGE_FULL = 4  # more large-reach particles than the large set holds
 EXTRA_FULL = 16  # more rows than M need slots beyond K
-COMPACT_FULL_BIT = 32  # (COMPACT_FULL of jaxsph.pairs, raised there)
+# (32 is COMPACT_FULL of jaxsph.pairs.)
 
 
 def round_capacity(x: float, minimum: int = 4) -> int:
@@ -690,18 +690,16 @@ def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
     n, dim = pos.shape
     x = np.array(pos, np.float64)
     reach = np.asarray(reach, np.float64)
-    side, per = [], []
+    side = []
     for k in range(dim):
         if physics.boundary[k][0] == "periodic":
             L = float(physics.box[k])
             x[:, k] = np.mod(x[:, k], L)
             x[:, k] = np.where(x[:, k] >= L, 0.0, x[:, k])
             side.append(L)
-            per.append(True)
         else:  # no wrap: a box wider than the particles' span plus the reach
             x[:, k] -= x[:, k].min()
             side.append(float(x[:, k].max()) + 2.0 * float(reach.max()) + 1.0)
-            per.append(False)
     tree = cKDTree(x, boxsize=side)
     balls = tree.query_ball_point(x, r=reach, return_sorted=False)
     lens = np.fromiter((len(b) for b in balls), np.int64, n)
@@ -710,25 +708,29 @@ def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
     a, b = np.concatenate([a, b]), np.concatenate([b, a])
     key = np.unique(a[a != b] * n + b[a != b])
     a, b = key // n, key % n
-    d = np.asarray(pos, np.float64)[a] - np.asarray(pos, np.float64)[b]
-    for k in range(dim):  # the minimum image, as the compiled displacement takes it
-        if per[k]:
-            L = side[k]
-            d[:, k] = np.mod(d[:, k] + 0.5 * L, L) - 0.5 * L
+    d = _host_displacement(physics, pos, a, b)
     lim = np.maximum(reach[a], reach[b])
     inside = np.sum(d * d, axis=1) < lim * lim
     return a[inside], b[inside]
+
+
+def _host_displacement(physics: Physics, pos: np.ndarray, a: np.ndarray,
+                       b: np.ndarray) -> np.ndarray:
+    """Host: ``r_a - r_b`` of the pairs ``(a, b)``, the minimum image on periodic axes, as the
+    compiled displacement takes it."""
+    d = np.asarray(pos, np.float64)[a] - np.asarray(pos, np.float64)[b]
+    for k in range(physics.dim):
+        if physics.boundary[k][0] == "periodic":
+            L = float(physics.box[k])
+            d[:, k] = np.mod(d[:, k] + 0.5 * L, L) - 0.5 * L
+    return d
 
 
 def _host_compact_count(physics: Physics, pos: np.ndarray, h: np.ndarray, margin: float,
                         a: np.ndarray, b: np.ndarray) -> int:
     """Host: how many of the pairs ``(a, b)`` lie within ``max(c_a, c_b)``, ``c = support *
     margin * h`` (what :func:`jaxsph.pairs.compact_block` keeps of a fresh list)."""
-    d = np.asarray(pos, np.float64)[a] - np.asarray(pos, np.float64)[b]
-    for k in range(physics.dim):  # the minimum image on periodic axes
-        if physics.boundary[k][0] == "periodic":
-            L = float(physics.box[k])
-            d[:, k] = np.mod(d[:, k] + 0.5 * L, L) - 0.5 * L
+    d = _host_displacement(physics, pos, a, b)
     c = physics.kernel_obj.support * margin * np.asarray(h, np.float64)
     lim = np.maximum(c[a], c[b])
     return int(np.sum(np.sum(d * d, axis=1) < lim * lim))
@@ -813,7 +815,7 @@ def allocate(physics: Physics, position: Array, h: Array,
         ValueError: a reach wider than half a periodic box (the minimum image would see a
             neighbour twice), or a cell list asked for where it cannot fit.
     """
-    from .pairs import GHOSTS_FULL, count_ghost_rows
+    from .pairs import COMPACT_FULL, GHOSTS_FULL, count_ghost_rows
 
     settings = settings or NeighborSettings()
     margin = float(settings.cutoff_margin if margin is None else margin)
@@ -935,7 +937,7 @@ def allocate(physics: Physics, position: Array, h: Array,
                      for (p, q), (a, b) in zip(states, pairs, strict=True))
         prev_c = previous.compact if keep else 0
         # A total over all pairs changes smoothly: it grows by half when full, by 15 % ahead.
-        size = (settle(inside * mult + 4, prev_c, COMPACT_FULL_BIT, 1.5, 1.15) if prev_c
+        size = (settle(inside * mult + 4, prev_c, COMPACT_FULL, 1.5, 1.15) if prev_c
                 else round_capacity(inside * mult + 4))
         slots = n * search.capacity + search.extra_rows * search.extra_capacity
         if settings.compact == "on" or prev_c or slots > COMPACT_WHEN * size:

@@ -39,10 +39,10 @@ import numpy as np
 from jax import Array
 
 from .boundary import wall_images
-from .neighbors import COMPACT_FULL_BIT, NeighborList, NeighborSearch, make_space
+from .neighbors import NeighborList, NeighborSearch, make_space
 
 GHOSTS_FULL = 8  # more near-wall particles than a ghost block holds
-COMPACT_FULL = COMPACT_FULL_BIT  # more pairs within their supports than the compacted block holds
+COMPACT_FULL = 32  # more pairs within their supports than the compacted block holds
 
 
 class PairBlock(eqx.Module):
@@ -273,12 +273,12 @@ def make_pairs(position: Array, nbrs: NeighborList,
     """``(blocks, overflow bits)``: the real pairs (the compacted block where
     ``search.compact`` is set; otherwise every row's first K neighbours, then the long rows'
     further ones), then the ghost block of the walls."""
-    displacement, _ = make_space(search.physics)
     overflow = jnp.asarray(0, jnp.int32)
     if search.compact:
         blk, overflow = compact_block(position, nbrs, search)
         blocks = [blk]
     else:
+        displacement, _ = make_space(search.physics)
         blocks = [pair_geometry(position, nbrs.idx, displacement)]
         if nbrs.extra_rows.shape[0]:
             blocks.append(pair_geometry(position, nbrs.extra_idx, displacement,
