@@ -30,6 +30,7 @@ from .boundary import check_positions, normalize_boundary
 FORMULATIONS = ("gradh", "averaged")
 VISCOSITIES = ("monaghan", None)
 SWITCHES = (None, "balsara")
+GRADIENTS = ("kernel", "iad")
 EOS_CHOICES = ("ideal", "isothermal")
 
 
@@ -105,6 +106,13 @@ class Physics:
         viscosity_switch: None or "balsara" (SPEC.md section 10: Pi_ab times the mean of
             f = |div v| / (|div v| + |curl v| + 1e-4 c / h), which turns the viscosity off in
             shear); not built unless asked for.
+        gradient: how the pressure force and the compression work take their gradients:
+            "kernel" (grad W, SPEC.md sections 4-5) or "iad" (the integral approach of
+            Garcia-Senz et al. 2012 in its conservative form, Rosswog 2015: grad_a W_ab is
+            replaced by ``C_a (r_b - r_a) W(r_ab, h_a)`` with the matrix
+            ``C_a = [sum_b (m_b/rho_b) (r_b - r_a)(r_b - r_a)^T W(r_ab, h_a)]^-1``, which makes
+            the gradient of a linear field exact on any particle arrangement); not built
+            unless asked for.
         eos: "ideal" (P = (gamma-1) rho e) or "isothermal" (P = c0^2 rho, c0^2 = (gamma-1) e).
         cfl: Courant factor C_cfl (SPEC.md section 7).
         force_cfl: the force-criterion factor C_f.
@@ -122,6 +130,7 @@ class Physics:
     h_tol: float = 1e-8
     viscosity: str | None = "monaghan"
     viscosity_switch: str | None = None
+    gradient: str = "kernel"
     eos: str = "ideal"
     cfl: float = 0.3
     force_cfl: float = 0.25
@@ -152,6 +161,8 @@ class Physics:
                              f"{self.viscosity_switch!r}")
         if self.viscosity_switch is not None and self.viscosity is None:
             raise ValueError("viscosity_switch needs a viscosity to switch")
+        if self.gradient not in GRADIENTS:
+            raise ValueError(f"gradient must be one of {GRADIENTS}, got {self.gradient!r}")
         if self.eos not in EOS_CHOICES:
             raise ValueError(f"eos must be one of {EOS_CHOICES}, got {self.eos!r}")
         for name in ("eta_h", "cfl", "force_cfl", "h_tol"):

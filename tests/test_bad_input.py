@@ -92,6 +92,9 @@ def test_unknown_scene_and_parameter():
             jaxsph.run("sod", rho_lft=1.0)
         with pytest.raises(ValueError, match=r"kernel"):
             jaxsph.run("sod", kernel="gauss")
+        with pytest.raises(ValueError, match=r"gradient must be one of \('kernel', 'iad'\), "
+                                             r"got 'sideways'"):
+            jaxsph.run("sod", gradient="sideways")
 
 
 @pytest.mark.parametrize("kw,message", [

@@ -47,9 +47,9 @@ def test_sound_wave_1d_converges_at_second_order():
 def test_sound_wave_travels_in_2d_and_3d(dim):
     """The plane wave crosses the periodic box once and returns: its velocity error is a
     small fraction of the amplitude (a wave that stood still or reversed would be off by
-    about 100 % of it; with M4 the error levels off near 9 % in 2-D), and nothing moves
-    across the wave."""
-    res = jaxsph.run("sound_wave", dim=dim, n=32)  # M6 by default in 2-D/3-D
+    about 100 % of it; with M4 and the kernel gradient the error levels off near 9 % in
+    2-D), and nothing moves across the wave."""
+    res = jaxsph.run("sound_wave", dim=dim, n=32)  # M6, IAD, h = 1.4 dx by default here
     rel = res.summary["metrics"]["l1_v_relative"]
     assert rel < 0.04, rel
     v = res.frames[-1]["velocity"]
@@ -58,12 +58,13 @@ def test_sound_wave_travels_in_2d_and_3d(dim):
 
 
 def test_sound_wave_2d_with_a_wide_kernel_converges_at_second_order():
-    """At h = 1.2 dx the 2-D wave's error levels off (a fixed phase error from the lattice
-    sums: 4.7e-7 at 128, 4.0e-7 at 256); at h = 2.4 dx that error is below the resolution's
-    own and the error falls as dx^2 (measured orders 1.76 / 1.95 / 2.03 from 32 to 256)."""
+    """With the kernel gradient at h = 1.2 dx the 2-D wave's error levels off (a fixed phase
+    error from the lattice sums: 4.7e-7 at 128, 4.0e-7 at 256); at h = 2.4 dx that error is
+    below the resolution's own and the error falls as dx^2 (measured orders 1.76 / 1.95 /
+    2.03 from 32 to 256)."""
     ns, errs = [64, 128], []
     for n in ns:
-        res = jaxsph.run("sound_wave", dim=2, n=n, eta_h=2.4)
+        res = jaxsph.run("sound_wave", dim=2, n=n, eta_h=2.4, gradient="kernel")
         errs.append(res.summary["metrics"]["l1_v"])
     order = observed_order(ns, errs)
     assert order > 1.8, (errs, order)

@@ -19,6 +19,20 @@ gradh (SPEC.md section 3)::
 
 where the viscous terms use the averaged kernel gradient in both formulations. The sums
 run over the pair blocks of :mod:`jaxsph.pairs` (real neighbours, then wall ghosts).
+
+With ``Physics.gradient == "iad"`` (the integral approach to derivatives, in the conservative
+form of Rosswog 2015) the pressure terms take ``G_a = -C_a r_ab W(r_ab, h_a)`` in place of
+``grad_a W(r_ab, h_a)`` (and ``G_b = -C_b r_ab W(r_ab, h_b)`` for the neighbour's side), with
+``C_a = [sum_b (m_b/rho_b) r_ab r_ab^T W(r_ab, h_a)]^-1`` (see :func:`iad_matrix`)::
+
+    dv_a/dt = - sum_b m_b [P_a/rho_a^2 G_a + P_b/rho_b^2 G_b] - visc
+    de_a/dt = P_a/rho_a^2 sum_b m_b v_ab . G_a + visc heating
+
+``G_a`` and ``G_b`` both change sign when a and b swap, so momentum and energy are still
+conserved to round-off (angular momentum is not: the pair force is no longer central). The
+gradient of a linear field is exact on any arrangement, which removes the lattice error
+that a radial kernel's sums carry in 2-D and 3-D at a fixed h/dx (the sound wave's phase
+error; README, Accuracy). No Omega term enters (C already normalises the sum).
 """
 
 from __future__ import annotations
@@ -88,6 +102,52 @@ def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array
     return div / rho, curl_norm / rho
 
 
+def _inverse_spd(m: Array, dim: int) -> tuple[Array, Array]:
+    """Closed-form inverse of ``[n, dim, dim]`` symmetric matrices and a ``[n]`` flag that is
+    False where one is too close to singular (determinant below 1e-8 of its trace's scale)."""
+    if dim == 1:
+        det = m[:, 0, 0]
+        adj = jnp.ones_like(m)
+    elif dim == 2:
+        a, b, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+        det = a * d - b * b
+        adj = jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-b, a], -1)], -2)
+    else:
+        r0, r1, r2 = m[:, 0], m[:, 1], m[:, 2]
+        c0, c1, c2 = jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)
+        det = jnp.sum(r0 * c0, axis=-1)
+        adj = jnp.stack([c0, c1, c2], -1)  # symmetric m: columns are the cross products
+    scale = (jnp.trace(m, axis1=1, axis2=2) / dim) ** dim
+    ok = det > 1e-8 * scale
+    inv = adj / jnp.where(ok, det, 1.0)[:, None, None]
+    return jnp.where(ok[:, None, None], inv, 0.0), ok
+
+
+def iad_matrix(blocks, mass: Array, h: Array, rho: Array,
+               physics: Physics) -> tuple[Array, Array]:
+    """The integral-approach matrices ``C_a [n, dim, dim]`` and the ``[n]`` flag of those
+    that could be inverted (a particle whose neighbours span fewer than ``dim`` directions
+    falls back to the kernel gradient, which keeps the pair terms antisymmetric).
+
+    ``C_a^-1 = sum_b (m_b / rho_b) r_ab r_ab^T W(r_ab, h_a)`` over all pair blocks (the self
+    term adds nothing). Ghosts carry their source's m, rho and h."""
+    kernel, dim = physics.kernel_obj, physics.dim
+    tau = jnp.zeros((h.shape[0], dim, dim), h.dtype)
+    vol = mass / rho
+    for blk in blocks:
+        vb = jnp.where(blk.mask, vol[blk.idx], 0.0)
+        wa = kernel.w(blk.r, blk.gather_rows(h)[:, None], dim)
+        outer = blk.dr[..., :, None] * blk.dr[..., None, :]
+        (tau,) = blk.scatter_many((tau,), (jnp.sum((vb * wa)[..., None, None] * outer, axis=1),))
+    return _inverse_spd(tau, dim)
+
+
+def _iad_side(cr: Array, ok: Array, dr: Array, w: Array, f: Array) -> Array:
+    """``G = -C r_ab W`` for one side of each pair, from ``cr = C r_ab [R, K, dim]``, or the
+    kernel gradient ``r_ab f`` where ``ok [R, K]`` says that side's ``C`` is unusable."""
+    return jnp.where(ok[..., None], -cr * w[..., None], dr * f[..., None])
+
+
 def balsara(div: Array, curl: Array, c: Array, h: Array) -> Array:
     """Balsara (1995) shear limiter ``f = |div v| / (|div v| + |curl v| + 1e-4 c / h)``."""
     den = jnp.abs(div) + curl + 1e-4 * c / h
@@ -96,8 +156,9 @@ def balsara(div: Array, curl: Array, c: Array, h: Array) -> Array:
 
 def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Array,
                  P: Array, c: Array, omega: Array, params: Params, physics: Physics,
-                 switch: Array | None = None):
-    """Per-row (accel, de/dt, max |mu|) of one pair block (SPEC.md sections 3-6)."""
+                 switch: Array | None = None, iad: tuple | None = None):
+    """Per-row (accel, de/dt, max |mu|) of one pair block (SPEC.md sections 3-6); ``iad`` is
+    ``(C, ok)`` of :func:`iad_matrix` when the pressure terms take the integral gradients."""
     kernel, dim = physics.kernel_obj, physics.dim
     j = blk.idx
     row = blk.gather_rows
@@ -108,7 +169,23 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
     f_bar = 0.5 * (f_a + f_b)
     v_ab = row(velocity)[:, None, :] - blk.neighbor_velocity(velocity)
     vr = jnp.sum(v_ab * blk.dr, axis=-1)
-    if physics.formulation == "gradh":
+    pressure_force = None
+    if iad is not None:
+        c_mat, ok = iad
+        c_b = c_mat[j]
+        if blk.flip is not None:  # a mirror ghost's matrix is its source's, reflected
+            c_b = c_b * blk.flip[:, None, :, None] * blk.flip[:, None, None, :]
+        ok_a = jnp.broadcast_to(row(ok)[:, None], blk.r.shape)
+        g_a = _iad_side(jnp.einsum("rij,rkj->rki", row(c_mat), blk.dr), ok_a, blk.dr,
+                        kernel.w(blk.r, h_row[:, None], dim), f_a)
+        g_b = _iad_side(jnp.einsum("rkij,rkj->rki", c_b, blk.dr), ok[j], blk.dr,
+                        kernel.w(blk.r, h[j], dim), f_b)
+        pa = P / (rho * rho)
+        pressure_force = -jnp.sum(mb[..., None] * (row(pa)[:, None, None] * g_a
+                                                   + pa[j][..., None] * g_b), axis=1)
+        coef = jnp.zeros_like(blk.r)
+        dedt = row(pa) * jnp.sum(mb * jnp.sum(v_ab * g_a, axis=-1), axis=1)
+    elif physics.formulation == "gradh":
         pa = P / (omega * rho * rho)
         coef = mb * (row(pa)[:, None] * f_a + pa[j] * f_b)
         dedt = row(pa) * jnp.sum(mb * f_a * vr, axis=1)
@@ -131,6 +208,8 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
     else:
         mu_max = jnp.zeros_like(h_row)
     accel = -jnp.sum(coef[..., None] * blk.dr, axis=1)
+    if pressure_force is not None:
+        accel = accel + pressure_force
     return accel, dedt, mu_max
 
 
@@ -155,6 +234,9 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         div, curl = jax.named_call(velocity_gradient, name="velocity_gradient")(
             blocks, velocity, mass, h, rho, physics)
         switch = balsara(div, curl, c, h)
+    iad = None
+    if physics.gradient == "iad":
+        iad = jax.named_call(iad_matrix, name="iad_matrix")(blocks, mass, h, rho, physics)
 
     def force_pass():
         accel = jnp.zeros_like(position)
@@ -162,7 +244,7 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         mu_max = jnp.zeros_like(h)
         for blk in blocks:
             a, de, mu = _block_terms(blk, velocity, mass, h, rho, P, c, dens.omega, params,
-                                     physics, switch)
+                                     physics, switch, iad)
             accel, dedt = blk.scatter_many((accel, dedt), (a, de))
             mu_max = (jnp.maximum(mu_max, mu) if blk.all_rows
                       else mu_max.at[blk.rows].max(mu, mode="drop"))

@@ -18,7 +18,8 @@ from ..state import Params, Particles, Physics
 
 # Options every scene accepts through ``--set`` / keyword arguments.
 PHYSICS_OPTIONS = ("kernel", "formulation", "adaptive_h", "eta_h", "h_iterations", "h_tol",
-                   "viscosity", "viscosity_switch", "eos", "cfl", "force_cfl")
+                   "viscosity", "viscosity_switch", "gradient", "eos", "cfl",
+                   "force_cfl")
 PARAM_OPTIONS = ("alpha", "beta")
 NULLABLE = ("viscosity", "viscosity_switch")  # options that accept "none" to switch a term off
 

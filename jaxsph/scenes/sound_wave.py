@@ -9,14 +9,20 @@ equal-mass particles from a lattice (``x = x0 + (A / 2 pi) cos(2 pi x0)``), with
 velocity ``v = c A sin(2 pi x)`` and the adiabatic energy ``e = p / ((gamma - 1) rho)``,
 ``p = p0 (rho / rho0)^gamma``.
 
-Kernel: M4 in 1-D, M6 in 2-D and 3-D unless ``kernel`` is given. On a square or cubic
-lattice at a fixed h / dx, the multi-dimensional kernel sums give the SPH sound speed a small
-error that does not shrink with resolution, so the L1 error levels off instead of falling at
-second order: measured here after one period, M4 (h = 1.2 dx) levels off at about 9 % (2-D)
-and 6 % (3-D) of the amplitude, M6 at a few tenths of a per cent (benchmarks/accuracy.py).
-The error is a phase error (the SPH sound speed is about 1e-3 slow with M6 at h = 1.2 dx in
-2-D); with twice the width (``eta_h=2.4``, about 160 neighbours in 2-D) it falls below the
-resolution's own error and the order is 2 again (the "2-D wide" study).
+Physics: in 1-D the defaults (M4, kernel gradients, h = 1.2 dx). In 2-D and 3-D the scene
+defaults to M6, ``gradient="iad"`` and ``eta_h=1.4`` (each yields to the user's choice). On a
+square or cubic lattice at a fixed h / dx, the kernel gradient's sums carry an error that
+does not shrink with resolution: the SPH sound speed is off by a fixed fraction, so the L1
+error levels off instead of falling at second order (measured after one period with M6 at
+h = 1.2 dx: 4.7e-7 at 128 in 2-D, a few tenths of a per cent of the amplitude; with M4 9 %
+in 2-D and 6 % in 3-D; benchmarks/accuracy.py). The integral-approach gradient
+(:mod:`jaxsph.physics.forces`) is exact for linear fields on any arrangement, and the error
+then falls as dx^2 (orders 1.93 in 2-D from 16 to 256, 1.92 in 3-D from 16 to 64). Its
+width is 1.4 dx because the lattice is a stable arrangement for it only in a window:
+the linearised dynamics (every mode along x and along the diagonal) has a growing
+transverse mode at the lattice's shortest wavelength with M6 at h = 1.2 dx (growth rate
+about 0.06 c / dx in 2-D) and 1.3 dx, and with M4 or Wendland C2 at any width tried;
+M6 at 1.4 and 1.5 dx has none.
 
 The reference is the linear solution ``delta(x - c t)``; after a whole number of periods it
 is the initial wave. The headline figure is L1(v_x) over all particles, also relative to the
@@ -44,8 +50,10 @@ def build_sound_wave(dim: int = 1, n: int = 64, rows: int = 0, amplitude: float 
     if n < 8:
         raise ValueError(f"n must be >= 8 particles per wavelength, got {n}")
     options = dict(physics_options or {})
-    if dim > 1:  # M4's lattice sums cost a resolution-independent error here (module doc)
+    if dim > 1:  # the kernel gradient's lattice sums cost a fixed error here (module doc)
         options.setdefault("kernel", "m6")
+        options.setdefault("gradient", "iad")
+        options.setdefault("eta_h", 1.4)
     physics = Physics(dim=dim, box=(1.0,) * dim, **options)
     # Across: enough rows that the kernel's reach (with the list's margin) fits twice.
     need = int(math.ceil(2.3 * physics.kernel_obj.support * physics.eta_h)) + 1
@@ -107,7 +115,7 @@ SOUND_WAVE = register(SceneSpec(
     builder=build_sound_wave,
     defaults=dict(dim=1, n=64, rows=0, amplitude=1e-4, gamma=5.0 / 3.0, periods=1.0,
                   t_end=0.0),
-    docs=dict(dim="dimension (1, 2, 3; M6 kernel in 2-D/3-D unless kernel is set)",
+    docs=dict(dim="dimension (1, 2, 3; in 2-D/3-D M6, gradient=iad and eta_h=1.4 unless set)",
               n="particles per wavelength (the box is one)",
               rows="lattice spacings across in 2-D/3-D (0: the fewest the kernel allows)",
               amplitude="delta rho / rho",
