@@ -15,7 +15,14 @@ _jax.config.update("jax_enable_x64", True)
 from .api import Result, run  # noqa: E402
 from .driver import RunResult, SimulationError, prepare  # noqa: E402
 from .driver import run as run_particles  # noqa: E402
-from .integrate import SimState, bootstrap, make_step, simulate, simulation_status  # noqa: E402
+from .integrate import (  # noqa: E402
+    SimState,
+    bootstrap,
+    make_step,
+    simulate,
+    simulate_ensemble,
+    simulation_status,
+)
 from .kernels import KERNELS, Kernel, get_kernel  # noqa: E402
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate  # noqa: E402
 from .physics import calcforce  # noqa: E402
@@ -51,5 +58,6 @@ __all__ = [
     "run_particles",
     "scene_parameters",
     "simulate",
+    "simulate_ensemble",
     "simulation_status",
 ]

@@ -77,18 +77,13 @@ def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics:
     return SimState(p, d, jnp.asarray(time, dtype), jnp.asarray(0, jnp.int32))
 
 
-def make_step(physics: Physics, search: NeighborSearch,
-              fixed_dt: float | None = None) -> Callable:
-    """``step(state, nbrs, params, t_end, scale=1) -> (state, nbrs)``: one leapfrog step.
-
-    ``dt`` is ``fixed_dt`` if given, else the criteria of the last CALCFORCE, times
-    ``scale``; it is shortened so that the step lands exactly on ``t_end`` and is 0 once
-    there.
-    """
+def _halves(physics: Physics, search: NeighborSearch, fixed_dt: float | None):
+    """The two halves of a step around its neighbour update: ``predict(state, t_end,
+    scale) -> mid`` (the step length and DRIFT1) and ``correct(state, mid, nbrs, params,
+    t_end) -> state`` (CALCFORCE, KICK, DRIFT2)."""
     _, shift = make_space(physics)
 
-    def step(state: SimState, nbrs: NeighborList, params: Params, t_end: Array,
-             scale: Array | float = 1.0):
+    def predict(state: SimState, t_end: Array, scale):
         p, d = state.particles, state.derivs
         dt = jnp.asarray(fixed_dt, d.dt.dtype) if fixed_dt is not None else d.dt
         dt = dt * scale
@@ -99,15 +94,71 @@ def make_step(physics: Physics, search: NeighborSearch,
         r = shift(p.position, p.velocity * half)                       # DRIFT1
         v_pred = p.velocity + d.accel * half
         e_pred = p.internal_energy + d.dedt * half
-        nbrs = search.update(r, p.smoothing_length, nbrs)
+        return r, v_pred, e_pred, dt, last
+
+    def correct(state: SimState, mid, nbrs: NeighborList, params: Params, t_end: Array):
+        p = state.particles
+        r, v_pred, e_pred, dt, last = mid
         new = calcforce(r, v_pred, e_pred, p.mass, p.smoothing_length, nbrs, params,
                         physics, search)                                # CALCFORCE
         v = p.velocity + new.accel * dt                                 # KICK
         e = p.internal_energy + new.dedt * dt
-        r = shift(r, v * half)                                         # DRIFT2
+        r = shift(r, v * 0.5 * dt)                                     # DRIFT2
         particles = Particles(r, v, e, p.mass, new.smoothing_length)
         t = jnp.where(last, t_end, state.time + dt)
-        return SimState(particles, new, t, state.step + 1), nbrs
+        return SimState(particles, new, t, state.step + 1)
+
+    return predict, correct
+
+
+def make_step(physics: Physics, search: NeighborSearch,
+              fixed_dt: float | None = None) -> Callable:
+    """``step(state, nbrs, params, t_end, scale=1) -> (state, nbrs)``: one leapfrog step.
+
+    ``dt`` is ``fixed_dt`` if given, else the criteria of the last CALCFORCE, times
+    ``scale``; it is shortened so that the step lands exactly on ``t_end`` and is 0 once
+    there.
+    """
+    predict, correct = _halves(physics, search, fixed_dt)
+
+    def step(state: SimState, nbrs: NeighborList, params: Params, t_end: Array,
+             scale: Array | float = 1.0):
+        mid = predict(state, t_end, scale)
+        nbrs = search.update(mid[0], state.particles.smoothing_length, nbrs)
+        return correct(state, mid, nbrs, params, t_end), nbrs
+
+    return step
+
+
+def shared_update(search: NeighborSearch, position: Array, h: Array,
+                  nbrs: NeighborList) -> NeighborList:
+    """:meth:`NeighborSearch.update` of a batch (leading member axis on every argument),
+    with one rebuild decision for the whole batch: every member's list is rebuilt when any
+    member needs it. Under ``vmap`` a per-member ``lax.cond`` becomes a ``select`` that
+    builds every list at every step; here the predicate is a scalar, so the build runs
+    only on the steps that need it (for all members at once, vmapped). Any list built at
+    or after a member's own need holds its pairs, so the results are those of the members
+    run one by one, up to the summation order of rebuilt lists."""
+    need = jnp.any(jax.vmap(search.needs_rebuild)(position, h, nbrs))
+    kept = eqx.tree_at(lambda nb: nb.h_last, nbrs, jax.lax.stop_gradient(h))
+    def build_all():  # one member after the other: a vmapped build sorts slower per member
+        return jax.lax.map(lambda a: search.build(*a), (position, h, nbrs))
+
+    return jax.lax.cond(need, build_all, lambda: kept)
+
+
+def make_ensemble_step(physics: Physics, search: NeighborSearch,
+                       fixed_dt: float | None = None) -> Callable:
+    """:func:`make_step` over a batch of members (a leading axis on the state, the lists
+    and ``params``), the neighbour update shared (:func:`shared_update`)."""
+    predict, correct = _halves(physics, search, fixed_dt)
+
+    def step(states: SimState, nbrs: NeighborList, params: Params, t_end: Array,
+             scale: Array | float = 1.0):
+        mid = jax.vmap(predict, in_axes=(0, None, None))(states, t_end, scale)
+        nbrs = shared_update(search, mid[0], states.particles.smoothing_length, nbrs)
+        new = jax.vmap(correct, in_axes=(0, 0, 0, 0, None))(states, mid, nbrs, params, t_end)
+        return new, nbrs
 
     return step
 
@@ -135,7 +186,32 @@ def simulate(particles: Particles, params: Params, physics: Physics, search: Nei
     step = make_step(physics, search, fixed_dt)
     t_end = jnp.asarray(t_end, particles.position.dtype)
     state = bootstrap(particles, nbrs, params, physics, search)
+    return _scan_steps(step, state, nbrs, params, t_end, n_steps, checkpoint_every,
+                       save_every)
 
+
+def simulate_ensemble(particles: Particles, params: Params, physics: Physics,
+                      search: NeighborSearch, nbrs: NeighborList, n_steps: int, *,
+                      fixed_dt: float | None = None, t_end: float = np.inf,
+                      checkpoint_every: int | None = None, save_every: int | None = None):
+    """:func:`simulate` of a batch of members in one program.
+
+    ``particles``, ``params`` and ``nbrs`` carry a leading member axis (members share one
+    particle count and one ``search``: see :func:`jaxsph.ensemble.batch_lists`). Equivalent
+    to ``jax.vmap`` of :func:`simulate`, except that the neighbour lists are rebuilt on one
+    decision for the whole batch (:func:`shared_update`) instead of on every step for every
+    member, which is what a vmapped ``lax.cond`` costs. Pure and differentiable; the
+    returned states and lists keep the member axis.
+    """
+    step = make_ensemble_step(physics, search, fixed_dt)
+    t_end = jnp.asarray(t_end, particles.position.dtype)
+    state = jax.vmap(bootstrap, in_axes=(0, 0, 0, None, None))(particles, nbrs, params,
+                                                               physics, search)
+    return _scan_steps(step, state, nbrs, params, t_end, n_steps, checkpoint_every,
+                       save_every)
+
+
+def _scan_steps(step, state, nbrs, params, t_end, n_steps, checkpoint_every, save_every):
     def body(carry, _):
         s, nb = carry
         return step(s, nb, params, t_end), None
