@@ -135,13 +135,15 @@ def shared_update(search: NeighborSearch, position: Array, h: Array,
     """:meth:`NeighborSearch.update` of a batch (leading member axis on every argument),
     with one rebuild decision for the whole batch: every member's list is rebuilt when any
     member needs it. Under ``vmap`` a per-member ``lax.cond`` becomes a ``select`` that
-    builds every list at every step; here the predicate is a scalar, so the build runs
-    only on the steps that need it (for all members at once, vmapped). Any list built at
-    or after a member's own need holds its pairs, so the results are those of the members
-    run one by one, up to the summation order of rebuilt lists."""
+    builds every list at every step; here the predicate is a scalar, so the builds run
+    only on the steps that need them, for every member, one after the other (``lax.map``:
+    a vmapped cell-list build measured 1.6-1.8 us per particle against 1.0 for one member
+    alone). Any list built at or after a member's own need holds its pairs, so the results
+    are those of the members run one by one, up to the summation order of rebuilt lists."""
     need = jnp.any(jax.vmap(search.needs_rebuild)(position, h, nbrs))
     kept = eqx.tree_at(lambda nb: nb.h_last, nbrs, jax.lax.stop_gradient(h))
-    def build_all():  # one member after the other: a vmapped build sorts slower per member
+
+    def build_all():
         return jax.lax.map(lambda a: search.build(*a), (position, h, nbrs))
 
     return jax.lax.cond(need, build_all, lambda: kept)
