@@ -53,6 +53,7 @@ def test_batch_lists_rejects_members_of_different_sizes():
         batch_lists([a.particles, a.particles], [a.params], a.physics)
 
 
+@pytest.mark.slow
 def test_ensemble_gradient_is_per_member():
     """d(loss_i)/d(alpha_i) of the batched run equals the single run's gradient."""
     scene = make_scene("sod", n=100)

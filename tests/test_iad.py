@@ -160,6 +160,7 @@ def test_iad_conserves_momentum_to_round_off_and_energy_at_second_order_in_dt():
     assert errors[0] > 0 and errors[1] < errors[0] / 3.0, errors
 
 
+@pytest.mark.slow
 def test_sound_wave_2d_and_3d_converge_at_second_order_with_iad():
     """The scene's multi-D defaults (M6, IAD, h = 1.4 dx): orders 1.88 (2-D) and 1.88 (3-D)
     from 16 to 32 measured, where the kernel gradient's fixed lattice error holds them to
@@ -176,6 +177,7 @@ def test_sound_wave_2d_and_3d_converge_at_second_order_with_iad():
         assert np.max(np.abs(res.frames[-1]["velocity"][:, 1:])) < 1e-3 * 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("eta,grows", [(1.4, False), (1.2, True)])
 def test_iad_lattice_is_stable_at_1_4_dx_and_not_at_1_2(eta, grows):
     """A 2-D wave with a transverse jitter of 1e-9 dx, for 10 periods at 64 per wavelength:
