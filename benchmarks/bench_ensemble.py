@@ -21,12 +21,11 @@ import argparse
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from _common import machine, table, write_json
 
 import jaxsph
-from jaxsph.ensemble import batch_lists
+from jaxsph.ensemble import batch_lists, stack
 from jaxsph.scenes.base import make_scene
 
 
@@ -47,7 +46,7 @@ def measure(scene, m: int, args) -> dict:
     params = [jaxsph.Params.create(alpha=a, beta=2 * a, gamma=gamma)
               for a in np.linspace(0.2, 2.0, m)]
     batch, search, nbrs_b = batch_lists([scene.particles] * m, params, physics)
-    params_b = jax.tree.map(lambda *x: jnp.stack(x), *params)
+    params_b = stack(params)
     one = jax.tree.map(lambda x: x[0], (batch, nbrs_b))
 
     def single(p, q, nb):
