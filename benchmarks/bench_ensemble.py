@@ -25,7 +25,7 @@ import numpy as np
 from _common import machine, table, write_json
 
 import jaxsph
-from jaxsph.ensemble import batch_lists, stack
+from jaxsph.batch import batch_lists, stack
 from jaxsph.scenes.base import make_scene
 
 

@@ -15,6 +15,7 @@ _jax.config.update("jax_enable_x64", True)
 from .api import Result, run  # noqa: E402
 from .driver import RunResult, SimulationError, prepare  # noqa: E402
 from .driver import run as run_particles  # noqa: E402
+from .ensemble_api import EnsembleResult, ensemble  # noqa: E402
 from .integrate import (  # noqa: E402
     SimState,
     bootstrap,
@@ -35,6 +36,7 @@ IMPORT_SECONDS = _time.perf_counter() - _IMPORT_T0
 __all__ = [
     "KERNELS",
     "SCENES",
+    "EnsembleResult",
     "Kernel",
     "NeighborList",
     "NeighborSearch",
@@ -50,6 +52,7 @@ __all__ = [
     "bootstrap",
     "calcforce",
     "allocate",
+    "ensemble",
     "get_kernel",
     "make_scene",
     "make_step",

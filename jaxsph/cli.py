@@ -1,4 +1,4 @@
-"""Command line: ``jaxsph run SCENE ...`` and ``jaxsph scenes``.
+"""Command line: ``jaxsph run SCENE ...``, ``jaxsph ensemble SCENE ...`` and ``jaxsph scenes``.
 
 Bad input is a one-line error and exit code 2; a run that fails (non-finite values, a
 collapsing time step) is a one-line error and exit code 3, with the last good state in
@@ -102,6 +102,64 @@ def cmd_run(args, import_s: float) -> int:
     return 0
 
 
+def print_ensemble(s: dict, limit: int = 12) -> None:
+    print(f"\n{s['scene']}: {s['members']} members of {s['n_particles']} particles, "
+          f"{s['precision']}, {s['ok']} finished, {len(s['failed'])} failed "
+          f"({s['processes']} process(es), {s['devices']} device(s))")
+    rows = s["member_summaries"]
+    keys = sorted({k for r in rows for k in r["values"]})
+    head = "member  " + "".join(f"{k:>12}" for k in keys) + "   L1(rho)      dE/E      status"
+    print(head)
+    for r in rows[:limit]:
+        vals = "".join(f"{r['values'][k]:>12.5g}" if isinstance(r["values"].get(k), float)
+                       else f"{r['values'].get(k, ''):>12}" for k in keys)
+        l1 = f"{r['l1']['rho']:.3e}" if r.get("l1") else "    -    "
+        de = _fmt(r["conservation"]["energy"]["relative_change"])
+        status = r["status"] if r["status"] == "ok" else f"failed: {r['cause']}"
+        print(f"{r['member']:>6}  {vals}   {l1}   {de}   {status}")
+    if len(rows) > limit:
+        print(f"  ... {len(rows) - limit} more in ensemble.json")
+    for f in s["failed"]:
+        print(f"  {f['message']}")
+    if s.get("l1"):
+        q = s["l1"]["rho"]
+        print(f"L1(rho) over the finished members: min {_fmt(q['min'])} (member "
+              f"{q['best_member']}), median {_fmt(q['median'])}, max {_fmt(q['max'])}")
+    t = s["timings"]
+    print(f"wall time: setup {t['setup_s']:.2f} s, compile {t['compile_s']:.2f} s, run "
+          f"{t['run_s']:.2f} s ({1e3 * t['run_s'] / max(s['members'], 1):.1f} ms per member); "
+          f"total {t.get('total_s', 0) + t.get('import_s', 0):.2f} s")
+
+
+def cmd_ensemble(args, import_s: float) -> int:
+    from pathlib import Path
+
+    from . import ensemble_api
+
+    overrides = _parse_set(args.set or [])
+    if args.n is not None:
+        overrides["n"] = args.n
+    if args.t_end is not None:
+        overrides["t_end"] = args.t_end
+    if args.distributed or args.coordinator:
+        import jax
+
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}-ensemble")
+    res = ensemble_api.ensemble(args.scene, members=args.members, vary=args.vary or [],
+                                sampling=args.sampling, seed=args.seed, perturb=args.perturb,
+                                precision=args.precision, out=out, progress=not args.quiet,
+                                timings={"import_s": import_s}, **overrides)
+    import jax
+
+    if jax.process_index() == 0:
+        print_ensemble(res.summary)
+        print(f"wrote {out}/ensemble.json, {out}/members/, {out}/final.h5")
+    return 0 if res.summary["ok"] else 3
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -114,6 +172,34 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--precision", choices=("f32", "f64"), default="f64")
     r.add_argument("--out", default=None, help=f"output directory (default {DEFAULT_OUT}/SCENE)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    e = sub.add_parser("ensemble", help="run many members of a scene in one program")
+    e.add_argument("scene", help="scene name (see 'jaxsph scenes')")
+    e.add_argument("--members", type=int, default=None,
+                   help="member count (grid sampling: may follow from the --vary points)")
+    e.add_argument("--vary", action="append", metavar="KEY=LO:HI[:N]",
+                   help="a varied key: a range, a range of N grid points, or V1,V2,... "
+                   "(repeatable)")
+    e.add_argument("--sampling", choices=("grid", "uniform", "lhs"), default="grid")
+    e.add_argument("--seed", type=int, default=0,
+                   help="seeds the sampling, each member's scene seed (seed + i) and the "
+                   "perturbations")
+    e.add_argument("--perturb", type=float, default=0.0,
+                   help="jitter the initial positions by up to this many particle spacings")
+    e.add_argument("--n", type=int, default=None, help="resolution (the scene's n)")
+    e.add_argument("--t-end", type=float, default=None, help="end time")
+    e.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="a scene parameter or option for every member (repeatable)")
+    e.add_argument("--precision", choices=("f32", "f64"), default="f64")
+    e.add_argument("--out", default=None,
+                   help=f"output directory (default {DEFAULT_OUT}/SCENE-ensemble)")
+    e.add_argument("--distributed", action="store_true",
+                   help="one of several processes: jax.distributed.initialize(), its settings "
+                   "detected from the cluster (Slurm, Open MPI, ...) or given below")
+    e.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="process 0's address (default: $JAX_COORDINATOR_ADDRESS or detected)")
+    e.add_argument("--num-processes", type=int, default=None)
+    e.add_argument("--process-id", type=int, default=None)
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("scenes", help="list the scenes and their parameters")
     return p
 
@@ -132,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "scenes":
             return cmd_scenes()
+        if args.command == "ensemble":
+            return cmd_ensemble(args, import_s)
         return cmd_run(args, import_s)
     except SimulationError as err:
         print(f"jaxsph: run failed: {err}", file=sys.stderr)

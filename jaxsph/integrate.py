@@ -199,7 +199,7 @@ def simulate_ensemble(particles: Particles, params: Params, physics: Physics,
     """:func:`simulate` of a batch of members in one program.
 
     ``particles``, ``params`` and ``nbrs`` carry a leading member axis (members share one
-    particle count and one ``search``: see :func:`jaxsph.ensemble.batch_lists`). Equivalent
+    particle count and one ``search``: see :func:`jaxsph.batch.batch_lists`). Equivalent
     to ``jax.vmap`` of :func:`simulate`, except that the neighbour lists are rebuilt on one
     decision for the whole batch (:func:`shared_update`) instead of on every step for every
     member, which is what a vmapped ``lax.cond`` costs. Pure and differentiable; the
@@ -321,6 +321,21 @@ def observe(state: SimState, nbrs: NeighborList, params: Params, physics: Physic
     return fields, (nb.overflow | ghost_bits).astype(jnp.int32)
 
 
+SNAP = 1e-6  # a step shorter than this fraction of the step is not taken
+
+
+def snap_time(state: SimState, t_end: Array, fixed_dt: float | None) -> SimState:
+    """``state`` with its time set to ``t_end`` where it falls short by less than
+    :data:`SNAP` of a step: rounding in the sum of the steps (100 steps of 2e-4 end at
+    0.019999999999999997) would otherwise take one more step, about 1e-18 long, whose
+    force evaluation at the end state replaces the mid-step derivatives the next step
+    starts from (a change of order dt in the trajectory, for nothing)."""
+    dt = state.derivs.dt if fixed_dt is None else jnp.asarray(fixed_dt, state.time.dtype)
+    gap = t_end - state.time
+    near = (gap > 0) & (gap <= SNAP * dt)
+    return eqx.tree_at(lambda s: s.time, state, jnp.where(near, t_end, state.time))
+
+
 def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
                fixed_dt: float | None = None, with_observe: bool = True) -> Callable:
     """``chunk(state, nbrs, params, t_end, dt_min)``: up to ``n_steps`` checked steps.
@@ -341,6 +356,7 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
     def chunk(state, nbrs, params, t_end, dt_min):
         def body(carry, observing):
             s, nb, status, bad_step, bad_particle, detail, seen = carry
+            s = snap_time(s, t_end, fixed_dt)
             active = (s.time < t_end) & (status == 0) & ~observing
             s_new, nb_new = jax.lax.cond(
                 active | observing,
@@ -372,3 +388,68 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
         return out[:6] + ((out[6] if with_observe else None),)
 
     return chunk
+
+
+RECOVERABLE = NEIGHBOR_OVERFLOW | H_BEYOND_LIST | H_NOT_CONVERGED
+
+
+def make_ensemble_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
+                        fixed_dt: float | None = None) -> Callable:
+    """:func:`make_chunk` over a batch of members (leading axis on states, lists, params).
+
+    ``chunk(states, nbrs, params, t_end, dt_min, alive)`` returns ``(states, nbrs, status,
+    bad_step, particle, detail, observed)`` with one entry per member (``observed``: the
+    fields and overflow bits of :func:`observe` at every member's returned state). A member
+    freezes at its first step that raises a status bit, as in :func:`make_chunk`, while the
+    others go on; members with ``alive`` false (failed for good earlier) never move. A
+    recoverable bit (:data:`RECOVERABLE`) in any member stops the whole batch, since the
+    host then re-runs the chunk from its start for every member with a larger list.
+    """
+    step = make_ensemble_step(physics, search, fixed_dt)
+    member_status = jax.vmap(lambda s, nb, dt_min: status_of(s, nb, search, physics, dt_min))
+
+    def chunk(states, nbrs, params, t_end, dt_min, alive):
+        def body(carry, observing):
+            s, nb, status, bad_step, bad_particle, detail, seen = carry
+            s = jax.vmap(snap_time, in_axes=(0, None, None))(s, t_end, fixed_dt)
+            active = (s.time < t_end) & (status == 0) & alive & ~observing
+            halted = jnp.any((status & RECOVERABLE) != 0)
+            go = (jnp.any(active) & ~halted) | observing
+            s_new, nb_new = jax.lax.cond(
+                go, lambda: step(s, nb, params, t_end, jnp.where(observing, 0.0, 1.0)),
+                lambda: (s, nb))
+            code, particle, bits = member_status(s_new, nb_new, dt_min)
+            code = jnp.where(active & go, code, 0)
+            keep = (code == 0) & active & go
+            first = (code != 0) & (status == 0)
+            d = s_new.derivs
+            fields = {"density": d.density, "pressure": d.pressure,
+                      "sound_speed": d.sound_speed, "smoothing_length": d.smoothing_length}
+            seen = (_tree_where(observing, fields, seen[0]),
+                    jnp.where(observing, (nb_new.overflow | d.overflow).astype(jnp.int32),
+                              seen[1]))
+            return (_member_where(keep, s_new, s), _member_where(keep, nb_new, nb),
+                    status | code, jnp.where(first, s_new.step, bad_step),
+                    jnp.where(first, particle, bad_particle),
+                    jnp.where(first, bits, detail), seen), None
+
+        m = alive.shape[0]
+        minus = jnp.full((m,), -1, jnp.int32)
+        zero = jnp.zeros((m,), jnp.int32)
+        h = states.particles.smoothing_length
+        blank = {"density": jnp.zeros_like(h), "pressure": jnp.zeros_like(h),
+                 "sound_speed": jnp.zeros_like(h), "smoothing_length": jnp.zeros_like(h)}
+        init = (states, nbrs, zero, minus, minus, zero, (blank, zero))
+        flags = jnp.arange(n_steps + 1) == n_steps
+        out, _ = jax.lax.scan(body, init, flags)
+        return out
+
+    return chunk
+
+
+def _member_where(keep, new, old):
+    """Per member (``keep`` [M]): ``new`` where kept, else ``old``, leaf by leaf."""
+    def pick(a, b):
+        k = keep.reshape(keep.shape + (1,) * (a.ndim - 1))
+        return jnp.where(k, a, b)
+    return jax.tree.map(pick, new, old)

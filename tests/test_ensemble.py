@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxsph
-from jaxsph.ensemble import batch_lists, stack
+from jaxsph.batch import batch_lists, stack
 from jaxsph.scenes.base import make_scene
 
 

@@ -45,3 +45,35 @@ def read_snapshot(path: str | Path) -> dict:
         out.update({k: (v.item() if np.ndim(v) == 0 else np.asarray(v))
                     for k, v in f.attrs.items()})
     return out
+
+
+def write_ensemble(path: str | Path, frames: list[dict], *, box, origin,
+                   members: dict | None = None, attrs: dict | None = None) -> Path:
+    """Write one frame per member (box frame) into one file with a leading member axis.
+
+    Datasets: the :data:`FIELDS` as ``[M, n, ...]`` (positions physical), ``time`` and
+    ``step`` ``[M]``, and each entry of ``members`` (per-member values, ``[M]``) under
+    ``members/<name>``. Attributes: ``dim``, ``box``, ``origin``, ``members`` and ``attrs``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for name in FIELDS:
+            data = np.stack([np.asarray(fr[name]) for fr in frames])
+            if name == "position":
+                data = data + np.asarray(origin, dtype=data.dtype)[None, None, :]
+            f.create_dataset(name, data=data)
+        f.create_dataset("time", data=np.array([fr["time"] for fr in frames], np.float64))
+        f.create_dataset("step", data=np.array([fr["step"] for fr in frames], np.int64))
+        group = f.create_group("members")
+        for name, values in (members or {}).items():
+            group.create_dataset(name, data=np.asarray(values))
+        f.attrs["dim"] = int(np.asarray(frames[0]["position"]).shape[1])
+        f.attrs["box"] = np.asarray(box, dtype=np.float64)
+        f.attrs["origin"] = np.asarray(origin, dtype=np.float64)
+        f.attrs["members"] = len(frames)
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
+    tmp.replace(path)
+    return path
