@@ -1,32 +1,48 @@
 """Per-member time of a batched ensemble against a loop of jitted single runs.
 
-Sod (1-D, gamma 1.4) at about 400 particles, a fixed step, alpha spread over [0.2, 2]
-with beta = 2 alpha. Three ways, in one process, each compiled before it is timed:
+Two flows, in one process, each way compiled before it is timed:
 
-- loop: ``jax.jit`` of one :func:`jaxsph.simulate` run, called once per member;
-- vmap: ``jax.jit(jax.vmap(...))`` of the same function (each member's neighbour update
-  is a ``lax.cond`` that vmap turns into a ``select``: every list is built every step);
+- ``sod``: 1-D Sod (gamma 1.4, about 400 particles in the tube, 810 in the mirrored box),
+  ``--steps`` steps of a fixed ``--dt``, alpha spread over [0.2, 2] with beta = 2 alpha;
+- ``kh``: the 2-D Kelvin-Helmholtz scene at ``--kh-n`` (about 4000 particles at 48), its
+  seeded mode's amplitude spread over [0.005, 0.02], ``--kh-steps`` steps.
+
+Three ways to run the members:
+
+- loop: ``jax.jit`` of one :func:`jaxsph.simulate` run, called once per member (the first
+  ``--loop-members`` are timed; the time per member does not depend on their number);
+- vmap: ``jax.jit(jax.vmap(...))`` of the same function (each member's neighbour update is
+  a ``lax.cond`` that vmap turns into a ``select``: every list is built every step);
 - ensemble: :func:`jaxsph.simulate_ensemble`, one rebuild decision for the batch.
 
-Reports the median per-member wall time of ``--repeats`` runs of each, and the speed-ups
-over the loop. Usage::
+Each is timed with two neighbour-list settings: the engine's defaults and the ensemble's
+(:data:`jaxsph.batch.ENSEMBLE_NEIGHBORS`: a cell list and a larger skin and h margin). The
+lists are sized with room (capacity multiplier 2) and every run's status is checked: a
+row whose lists overflowed is marked, not hidden. Reports the median per-member wall time
+of ``--repeats`` runs and the ratios to the loop at the same settings and at the engine's
+defaults. Usage::
 
-    python benchmarks/bench_ensemble.py [--members 64 256] [--n 405] [--steps 200]
-        [--repeats 3] [--loop-members 16] [--vmap-max 64]
+    python benchmarks/bench_ensemble.py [--members 64 256] [--kh-members 16] [--repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import jax
 import numpy as np
 from _common import machine, table, write_json
 
 import jaxsph
-from jaxsph.batch import batch_lists, stack
+from jaxsph.batch import ENSEMBLE_NEIGHBORS, batch_lists, stack
+from jaxsph.integrate import simulation_status
+from jaxsph.neighbors import NeighborSettings
 from jaxsph.scenes.base import make_scene
+
+SETTINGS = {"engine": NeighborSettings(capacity_multiplier=2.0),
+            "ensemble": replace(ENSEMBLE_NEIGHBORS, capacity_multiplier=2.0)}
 
 
 def _timed(fn, *args, repeats):
@@ -36,48 +52,58 @@ def _timed(fn, *args, repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         walls.append(time.perf_counter() - t0)
-    return float(np.median(walls)), walls
+    return float(np.median(walls))
 
 
-def measure(scene, m: int, args) -> dict:
-    """One row: ``m`` members, the loop (its first ``--loop-members``), vmap and ensemble."""
-    physics = scene.physics
-    gamma = float(scene.params.gamma)
-    params = [jaxsph.Params.create(alpha=a, beta=2 * a, gamma=gamma)
-              for a in np.linspace(0.2, 2.0, m)]
-    batch, search, nbrs_b = batch_lists([scene.particles] * m, params, physics)
+def members_of(flow: str, m: int, args):
+    if flow == "sod":
+        scene = make_scene("sod", n=args.n)
+        params = [jaxsph.Params.create(alpha=a, beta=2 * a, gamma=1.4)
+                  for a in np.linspace(0.2, 2.0, m)]
+        return scene.physics, [scene.particles] * m, params, args.steps, args.dt
+    amps = np.linspace(0.005, 0.02, m)
+    scenes = [make_scene("kelvin_helmholtz", n=args.kh_n, perturbation=float(a)) for a in amps]
+    return (scenes[0].physics, [s.particles for s in scenes], [s.params for s in scenes],
+            args.kh_steps, args.kh_dt)
+
+
+def measure(flow: str, m: int, label: str, args) -> dict:
+    physics, particles, params, steps, dt = members_of(flow, m, args)
+    batch, search, nbrs_b = batch_lists(particles, params, physics, SETTINGS[label])
     params_b = stack(params)
-    one = jax.tree.map(lambda x: x[0], (batch, nbrs_b))
 
     def single(p, q, nb):
-        return jaxsph.simulate(p, q, physics, search, nb, args.steps, fixed_dt=args.dt)[0]
+        return jaxsph.simulate(p, q, physics, search, nb, steps, fixed_dt=dt)
+
+    def member(i):
+        return jax.tree.map(lambda x: x[i], (batch, params_b, nbrs_b))
 
     loop_fn = jax.jit(single)
     k = min(args.loop_members, m)
-
-    def loop():
-        return [loop_fn(one[0], jax.tree.map(lambda x, i=i: x[i], params_b), one[1])
-                for i in range(k)]
-
-    loop_s, _ = _timed(loop, repeats=args.repeats)
-    per_loop = loop_s / k
-    ens_fn = jax.jit(lambda p, q, nb: jaxsph.simulate_ensemble(
-        p, q, physics, search, nb, args.steps, fixed_dt=args.dt)[0])
-    ens_s, _ = _timed(ens_fn, batch, params_b, nbrs_b, repeats=args.repeats)
-    row = {"members": m, "n": args.n, "steps": args.steps,
-           "loop_ms_per_member": 1e3 * per_loop,
-           "ensemble_ms_per_member": 1e3 * ens_s / m,
-           "ensemble_speedup": per_loop / (ens_s / m)}
-    if m <= args.vmap_max:
-        vm_fn = jax.jit(jax.vmap(single))
-        vm_s, _ = _timed(vm_fn, batch, params_b, nbrs_b, repeats=args.repeats)
-        row["vmap_ms_per_member"] = 1e3 * vm_s / m
-        row["vmap_speedup"] = per_loop / (vm_s / m)
-    # Same answers: the batched program's first member against its single run.
-    a = np.asarray(ens_fn(batch, params_b, nbrs_b).particles.position[0])
-    b = np.asarray(loop_fn(one[0], jax.tree.map(lambda x: x[0], params_b),
-                           one[1]).particles.position)
-    row["max_position_difference"] = float(np.max(np.abs(a - b)))
+    loop_s = _timed(lambda: [loop_fn(*member(i)) for i in range(k)], repeats=args.repeats) / k
+    ens_fn = jax.jit(lambda p, q, nb: jaxsph.simulate_ensemble(p, q, physics, search, nb,
+                                                                steps, fixed_dt=dt))
+    ens_s = _timed(ens_fn, batch, params_b, nbrs_b, repeats=args.repeats) / m
+    state, nb_out = ens_fn(batch, params_b, nbrs_b)
+    status = [simulation_status(*jax.tree.map(lambda x, i=i: x[i], (state, nb_out)), search,
+                                physics) for i in range(m)]
+    one_state, one_nb = loop_fn(*member(0))
+    row = {"flow": flow, "settings": label, "members": m,
+           "particles": int(batch.position.shape[1]), "steps": steps,
+           "builds": int(np.asarray(nb_out.builds)[0] - np.asarray(nbrs_b.builds)[0]),
+           "slots": int(nbrs_b.idx.shape[-1]),
+           "loop_ms": 1e3 * loop_s, "ensemble_ms": 1e3 * ens_s,
+           "ensemble_vs_loop": loop_s / ens_s,
+           "status": "ok" if not any(status) and not simulation_status(
+               one_state, one_nb, search, physics) else f"status bits {sorted(set(status))}",
+           "max_position_difference": float(np.max(np.abs(
+               np.asarray(state.particles.position[0])
+               - np.asarray(one_state.particles.position))))}
+    if m <= args.vmap_max and label == "engine":
+        vm_s = _timed(jax.jit(jax.vmap(single)), batch, params_b, nbrs_b,
+                      repeats=args.repeats) / m
+        row["vmap_ms"] = 1e3 * vm_s
+        row["vmap_vs_loop"] = loop_s / vm_s
     print(row, flush=True)
     return row
 
@@ -85,23 +111,38 @@ def measure(scene, m: int, args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--members", type=int, nargs="+", default=[64, 256])
-    ap.add_argument("--n", type=int, default=405)
+    ap.add_argument("--n", type=int, default=405, help="Sod: particles in the tube")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--dt", type=float, default=4e-4)
+    ap.add_argument("--kh-members", type=int, nargs="*", default=[16])
+    ap.add_argument("--kh-n", type=int, default=48)
+    ap.add_argument("--kh-steps", type=int, default=50)
+    ap.add_argument("--kh-dt", type=float, default=1e-3)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--loop-members", type=int, default=16,
-                    help="members timed in the loop (its per-member time does not depend on M)")
+    ap.add_argument("--loop-members", type=int, default=8)
     ap.add_argument("--vmap-max", type=int, default=64,
                     help="time the plain vmap only up to this many members (0: never)")
     args = ap.parse_args()
-    scene = make_scene("sod", n=args.n)
-    rows = [measure(scene, m, args) for m in args.members]
-    cols = [("members", "members", ""), ("loop_ms_per_member", "loop ms/member", ".1f"),
-            ("vmap_ms_per_member", "vmap ms/member", ".1f"),
-            ("ensemble_ms_per_member", "ensemble ms/member", ".1f"),
-            ("ensemble_speedup", "ensemble / loop", ".2f"), ("vmap_speedup", "vmap / loop", ".2f")]
-    cols = [c for c in cols if all(c[0] in r for r in rows)]
+    rows = []
+    for flow, counts in (("sod", args.members), ("kh", args.kh_members)):
+        for m in counts:
+            for label in SETTINGS:
+                rows.append(measure(flow, m, label, args))
+    for r in rows:  # against the loop at the engine's default settings
+        base = next(x for x in rows if x["flow"] == r["flow"] and x["members"] == r["members"]
+                    and x["settings"] == "engine")
+        r["ensemble_vs_default_loop"] = base["loop_ms"] / r["ensemble_ms"]
+    cols = [("flow", "flow", ""), ("particles", "n", ""), ("members", "M", ""),
+            ("settings", "lists", ""), ("slots", "K", ""), ("builds", "builds", ""),
+            ("loop_ms", "loop ms/member", ".1f"), ("ensemble_ms", "ensemble ms/member", ".1f"),
+            ("ensemble_vs_loop", "ens/loop", ".2f"),
+            ("ensemble_vs_default_loop", "ens/default loop", ".2f"), ("status", "status", "")]
     print(table(rows, cols))
+    vm = [r for r in rows if "vmap_ms" in r]
+    if vm:
+        print(table(vm, [("flow", "flow", ""), ("members", "M", ""),
+                         ("vmap_ms", "plain vmap ms/member", ".1f"),
+                         ("vmap_vs_loop", "vmap/loop", ".2f")]))
     path = write_json("ensemble", {"machine": machine(), "rows": rows, "args": vars(args)})
     print(f"wrote {path}")
 

@@ -759,7 +759,7 @@ def inner_check(opts: dict) -> dict:
         "log_steps": 1,
         "eval_steps": max(1, steps - 1),
         "wandb": False,
-        "ckp_dir": tempfile.mkdtemp(prefix="lbckp"),
+        "ckp_dir": None,  # unused: no checkpoints are stored
     }
     buf = io.StringIO()
     try:

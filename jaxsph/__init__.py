@@ -13,6 +13,7 @@ import jax as _jax  # noqa: E402
 _jax.config.update("jax_enable_x64", True)
 
 from .api import Result, run  # noqa: E402
+from .datasets import dataset  # noqa: E402
 from .driver import RunResult, SimulationError, prepare  # noqa: E402
 from .driver import run as run_particles  # noqa: E402
 from .ensemble_api import EnsembleResult, ensemble  # noqa: E402
@@ -52,6 +53,7 @@ __all__ = [
     "bootstrap",
     "calcforce",
     "allocate",
+    "dataset",
     "ensemble",
     "get_kernel",
     "make_scene",

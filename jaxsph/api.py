@@ -13,8 +13,8 @@ import numpy as np
 from . import driver
 from .driver import RunStats, SimulationError
 from .integrate import SimState
-from .io.hdf5 import write_snapshot
-from .metrics import conservation, l1_errors, physical_positions
+from .io.hdf5 import FrameWriter, write_snapshot
+from .metrics import conservation, l1_errors, physical_positions, totals
 from .neighbors import NeighborSettings
 from .scenes import SCENES, Scene, make_scene
 from .scenes.base import _coerce
@@ -62,7 +62,7 @@ def _num(name, value, kind=float, default=None):
 
 
 def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
-              wall: dict | None = None) -> dict:
+              wall: dict | None = None, totals: list[dict] | None = None) -> dict:
     """The summary dictionary (JSON-ready) of a finished run."""
     last = frames[-1]
     gamma = float(scene.params.gamma)
@@ -90,7 +90,7 @@ def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
         "l1": l1,
         "l1_region": list(scene.region) if scene.region is not None else None,
         "profile": scene.profile,
-        "conservation": conservation(frames, gamma),
+        "conservation": conservation(frames, gamma, totals),
         "timings": {"setup_s": stats.setup_s, "compile_s": stats.compile_s,
                     "run_s": stats.run_s} | (wall or {}),
         "neighbors": {"capacity": stats.neighbor_capacity,
@@ -116,7 +116,8 @@ def _to_physical(frame: dict, origin) -> dict:
 def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None = None,
         precision: str = "f64", out: str | Path | None = None, progress: bool = False,
         save_frames: bool = True, neighbor: NeighborSettings | None = None,
-        timings: dict | None = None, **overrides: Any) -> Result:
+        timings: dict | None = None, save_every: float | None = None,
+        **overrides: Any) -> Result:
     """Run a scene, like ``jaxsph run SCENE`` on the command line.
 
     Args:
@@ -129,6 +130,11 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
         save_frames: keep a frame after every chunk.
         neighbor: neighbour-list sizing (or the options below).
         timings: extra entries for the summary's timings (the CLI adds ``import_s``).
+        save_every: take a frame every ``save_every`` in time (the steps land on each),
+            instead of after every chunk; with ``out``, the frames are streamed to
+            ``out/frames.h5`` as the run goes and not kept in memory (``frames`` then holds
+            the first and the last; the summary's conservation covers them all, the
+            scene's own figures only those two).
         **overrides: scene parameters, physics options (kernel, formulation, eta_h, ...),
             ``alpha``/``beta``, and run options ``fixed_dt``, ``chunk_steps``, ``max_steps``,
             ``dt_min``, ``capacity_multiplier``, ``cutoff_margin``, ``skin``,
@@ -189,11 +195,27 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
             bar.set_postfix(step=int(state.step), refresh=False)
             bar.refresh()
 
+    save_times = writer = None
+    streamed: list[dict] = []
+    if save_every is not None:
+        save_every = float(save_every)
+        if not (np.isfinite(save_every) and save_every > 0):
+            raise ValueError(f"save_every must be a time > 0, got {save_every}")
+        count = int(np.floor(t_final / save_every + 1e-9))
+        save_times = [k * save_every for k in range(1, count + 1)
+                      if k * save_every < t_final * (1 - 1e-12)]
+        if out_dir is not None:
+            frames_h5 = FrameWriter(out_dir / "frames.h5", box=physics.box,
+                                    origin=scene.origin, gamma=gamma)
+
+            def writer(frame):
+                frames_h5(frame)
+                streamed.append(totals(frame))
     try:
         result = driver.run(scene.particles, scene.params, physics, t_final,
-                               fixed_dt=fixed_dt, chunk_steps=chunk_steps, max_steps=max_steps,
-                               dt_min=dt_min, neighbor=neighbor, save_frames=True,
-                               progress=callback)
+                            fixed_dt=fixed_dt, chunk_steps=chunk_steps, max_steps=max_steps,
+                            dt_min=dt_min, neighbor=neighbor, save_frames=True,
+                            progress=callback, save_times=save_times, on_frame=writer)
     except SimulationError as err:
         if out_dir is not None:
             frame = driver.frame_of(err.last_good)
@@ -204,9 +226,14 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
     finally:
         if bar is not None:
             bar.close()
+        if writer is not None:
+            frames_h5.close()
     wall = {"total_s": _time.perf_counter() - t_start} | (timings or {})
     scene = replace(scene, physics=result.physics)  # as run (h_iterations may have grown)
-    summary = summarize(scene, result.frames, result.stats, precision, wall)
+    summary = summarize(scene, result.frames, result.stats, precision, wall,
+                        streamed if writer is not None else None)
+    if writer is not None:
+        summary["frames_h5"] = {"frames": len(streamed), "save_every": save_every}
     frames = [_to_physical(f, scene.origin) for f in result.frames] if save_frames else [
         _to_physical(result.frames[-1], scene.origin)]
     res = Result(scene=scene, final=result.final, frames=frames, summary=summary,

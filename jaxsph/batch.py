@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 
 import equinox as eqx
@@ -40,10 +40,30 @@ from .integrate import (
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate
 from .state import Params, Particles, Physics
 
+ENSEMBLE_NEIGHBORS = NeighborSettings(cutoff_margin=1.3, skin=0.3, method="cell")
+"""The list settings of :func:`run_batch` unless told otherwise: more room for h to grow
+and particles to move than a single run's (``benchmarks/bench_ensemble.py``), since a batch
+rebuilds every member's list whenever any one member needs it, and a cell list even where
+a single run would test every pair (a box too small for cells falls back to that)."""
+
 
 def stack(trees: Sequence):
     """The pytrees ``trees`` (equal shapes) stacked along a new leading member axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _fitting(physics: Physics, particles: Particles,
+             settings: NeighborSettings) -> NeighborSettings:
+    """``settings``, or with ``method="auto"`` where a cell list does not fit the box."""
+    if settings.method != "cell":
+        return settings
+    try:
+        allocate(physics, particles.position, particles.smoothing_length, settings)
+    except ValueError as err:
+        if "cell list needs" not in str(err):
+            raise
+        return replace(settings, method="auto")
+    return settings
 
 
 def batch_lists(particles: Sequence[Particles], params: Sequence[Params], physics: Physics,
@@ -60,7 +80,7 @@ def batch_lists(particles: Sequence[Particles], params: Sequence[Params], physic
     if len(params) != len(particles):
         raise ValueError(f"got {len(particles)} members' particles but {len(params)} "
                          f"members' params")
-    settings = settings or NeighborSettings()
+    settings = _fitting(physics, particles[0], settings or ENSEMBLE_NEIGHBORS)
     ready = []
     for k, (p, q) in enumerate(zip(particles, params, strict=True)):
         try:
@@ -190,7 +210,7 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     if marks and not (marks[0] > 0 and marks[-1] <= t_end):
         raise ValueError(f"save_times must lie in (0, t_end = {t_end}], got {marks[0]:g} .. "
                          f"{marks[-1]:g}")
-    settings = neighbor or NeighborSettings()
+    settings = _fitting(physics, particles[0], neighbor or ENSEMBLE_NEIGHBORS)
     stats = RunStats()
     t_setup = _time.perf_counter()
     devices = list(jax.local_devices() if devices is None else devices)

@@ -96,9 +96,11 @@ def cmd_run(args, import_s: float) -> int:
         overrides["t_end"] = args.t_end
     out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}")
     res = api.run(args.scene, precision=args.precision, out=out, progress=not args.quiet,
-                  timings={"import_s": import_s}, **overrides)
+                  timings={"import_s": import_s}, save_every=args.save_every, **overrides)
     print_summary(res.summary)
-    print(f"wrote {out}/summary.json, {out}/final.h5, {out}/profiles.png")
+    extra = f", {out}/frames.h5 ({res.summary['frames_h5']['frames']} frames)" if (
+        "frames_h5" in res.summary) else ""
+    print(f"wrote {out}/summary.json, {out}/final.h5, {out}/profiles.png{extra}")
     return 0
 
 
@@ -160,6 +162,53 @@ def cmd_ensemble(args, import_s: float) -> int:
     return 0 if res.summary["ok"] else 3
 
 
+def cmd_dataset(args) -> int:
+    from . import datasets
+
+    overrides = _parse_set(args.set or [])
+    meta = datasets.dataset(args.scene, members=args.members, out=args.out,
+                           vary=args.vary or [], sampling=args.sampling, seed=args.seed,
+                           perturb=args.perturb, train=args.train, valid=args.valid,
+                           test=args.test, frames=args.frames, t_end=args.t_end, n=args.n,
+                           batch=args.batch, precision=args.precision,
+                           connectivity=args.connectivity, progress=not args.quiet,
+                           **overrides)
+    print(f"{args.out}: {meta['num_trajs_train']} train, {meta['num_trajs_valid']} valid, "
+          f"{meta['num_trajs_test']} test trajectories of {meta['sequence_length_train'] + 1} "
+          f"frames, {meta['num_particles_max']} particles, {meta['dim']}-D "
+          f"(frame every {meta['frame_dt']:.4g} = {meta['write_every']} steps of "
+          f"{meta['dt']:.4g})")
+    print(f"wrote {args.out}/train.h5, valid.h5, test.h5, metadata.json")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from pathlib import Path
+
+    from .io.hdf5 import read_frames, read_snapshot
+    from .io.vtk import write_series
+
+    if not args.vtu:
+        raise ValueError("jaxsph export: give a format (--vtu)")
+    directory = Path(args.dir)
+    if (directory / "frames.h5").exists():
+        frames = read_frames(directory / "frames.h5")
+    elif (directory / "final.h5").exists():
+        import h5py
+
+        with h5py.File(directory / "final.h5", "r") as f:
+            if "members" in f.attrs:
+                raise ValueError(f"{directory}/final.h5 holds an ensemble (a member axis); "
+                                 f"export a single run's directory")
+        frames = [read_snapshot(directory / "final.h5")]
+    else:
+        raise ValueError(f"{directory} holds neither frames.h5 nor final.h5 (run with "
+                         f"'jaxsph run ... --save-every DT --out {directory}')")
+    pvd = write_series(directory, frames)
+    print(f"wrote {pvd} and {len(frames)} VTU files in {directory / 'frames'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -172,6 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--precision", choices=("f32", "f64"), default="f64")
     r.add_argument("--out", default=None, help=f"output directory (default {DEFAULT_OUT}/SCENE)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--save-every", type=float, default=None, metavar="DT",
+                   help="stream a frame every DT in time to DIR/frames.h5")
     e = sub.add_parser("ensemble", help="run many members of a scene in one program")
     e.add_argument("scene", help="scene name (see 'jaxsph scenes')")
     e.add_argument("--members", type=int, default=None,
@@ -200,6 +251,35 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--num-processes", type=int, default=None)
     e.add_argument("--process-id", type=int, default=None)
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+    d = sub.add_parser("dataset", help="write LagrangeBench training data (train/valid/test.h5)")
+    d.add_argument("scene", help="scene name (2-D or 3-D; see 'jaxsph scenes')")
+    d.add_argument("--members", type=int, default=None, help="trajectories in all")
+    d.add_argument("--out", required=True, help="dataset directory")
+    d.add_argument("--vary", action="append", metavar="KEY=LO:HI[:N]",
+                   help="a varied key, as in 'jaxsph ensemble' (repeatable)")
+    d.add_argument("--sampling", choices=("grid", "uniform", "lhs"), default="grid")
+    d.add_argument("--seed", type=int, default=0,
+                   help="member i's scene seed and position jitter use seed + i")
+    d.add_argument("--perturb", type=float, default=0.05,
+                   help="jitter the initial positions by up to this many spacings")
+    d.add_argument("--train", type=int, default=None, help="train trajectories (80%%)")
+    d.add_argument("--valid", type=int, default=None, help="validation trajectories (10%%)")
+    d.add_argument("--test", type=int, default=None, help="test trajectories (10%%)")
+    d.add_argument("--frames", type=int, default=51,
+                   help="frames per trajectory (>= 26 for LagrangeBench's default windows)")
+    d.add_argument("--t-end", type=float, default=None, help="time of the last frame")
+    d.add_argument("--n", type=int, default=None, help="resolution (the scene's n)")
+    d.add_argument("--batch", type=int, default=8, help="members per compiled batch")
+    d.add_argument("--connectivity", type=float, default=1.45,
+                   help="default_connectivity_radius in units of the mean spacing")
+    d.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="a scene parameter or option for every member (repeatable)")
+    d.add_argument("--precision", choices=("f32", "f64"), default="f64")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    x = sub.add_parser("export", help="convert a run's frames for ParaView")
+    x.add_argument("dir", help="a run's output directory (frames.h5, else final.h5)")
+    x.add_argument("--vtu", action="store_true",
+                   help="VTU files (meshio) and a .pvd time series, DIR/frames.pvd")
     sub.add_parser("scenes", help="list the scenes and their parameters")
     return p
 
@@ -208,6 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     args = build_parser().parse_args(argv)
     import jaxsph
+    from jaxsph.datasets import DatasetError
     from jaxsph.driver import SimulationError
 
     import_s = jaxsph.IMPORT_SECONDS + (time.perf_counter() - t0)
@@ -220,8 +301,12 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_scenes()
         if args.command == "ensemble":
             return cmd_ensemble(args, import_s)
+        if args.command == "dataset":
+            return cmd_dataset(args)
+        if args.command == "export":
+            return cmd_export(args)
         return cmd_run(args, import_s)
-    except SimulationError as err:
+    except (SimulationError, DatasetError) as err:
         print(f"jaxsph: run failed: {err}", file=sys.stderr)
         return 3
     except ValueError as err:

@@ -288,7 +288,8 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         fixed_dt: float | None = None, chunk_steps: int = 100, max_steps: int = 10_000_000,
         dt_min: float | None = None, neighbor: NeighborSettings | None = None,
         save_frames: bool = True, progress: Callable[[SimState], None] | None = None,
-        max_retries: int = 20, max_h_raises: int = 4) -> RunResult:
+        max_retries: int = 20, max_h_raises: int = 4, save_times=None,
+        on_frame: Callable[[dict], None] | None = None) -> RunResult:
     """Run from ``particles`` to ``t_end`` with host checks after every chunk.
 
     Args:
@@ -304,6 +305,11 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         progress: called with the state after every chunk.
         max_retries: re-runs of one chunk (recoverable trouble) before giving up.
         max_h_raises: times the Newton iterations of the h solve may grow by 2.
+        save_times: if given, frames are taken at these times (the steps land on them
+            exactly), at the start and at the end, instead of after every chunk.
+        on_frame: called with every frame as it is taken; the frames are then not kept
+            in memory (except the first and the last), so that a long run streams them
+            to disk (:class:`jaxsph.io.hdf5.FrameWriter`).
 
     Raises:
         ValueError: bad input (before anything compiles).
@@ -338,7 +344,22 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         first_dt = t_end
     if dt_min is None:  # with a fixed step the criteria only advise; nothing collapses
         dt_min = 1e-6 * first_dt if fixed_dt is None else 0.0
-    frames = [frame_of(state)] if save_frames else []
+    frames: list = []
+    marks = None if save_times is None else sorted(float(t) for t in save_times)
+    if marks and not (marks[0] > 0 and marks[-1] <= t_end):
+        raise ValueError(f"save times must lie in (0, t_end = {t_end}], got {marks[0]:g} .. "
+                         f"{marks[-1]:g}")
+
+    def take(frame):
+        if on_frame is not None:
+            on_frame(frame)
+            frames[1:] = [frame] if frames else []
+            if not frames:
+                frames.append(frame)
+        elif save_frames:
+            frames.append(frame)
+
+    take(frame_of(state))
     t_end_arr = jnp.asarray(t_end, dtype)
     dt_min_arr = jnp.asarray(dt_min, dtype)
     compiled: dict = {}
@@ -369,78 +390,102 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
 
     retries = 0
     t_stop = float(t_end_arr)  # t_end as the run's dtype represents it (f32 rounds it)
-    while float(state.time) < t_stop:
-        if int(state.step) >= max_steps:
-            raise fail("max_steps", f"stopped after max_steps = {max_steps} steps at t = "
-                       f"{float(state.time):.6g} < t_end = {t_end}", int(state.step), None,
-                       state)
-        physics, search, nbrs = ctx["physics"], ctx["search"], ctx["nbrs"]
-        fn = get_chunk(physics, search, nbrs)
-        t0 = _time.perf_counter()
-        new_state, new_nbrs, status, bad_step, bad_particle, detail, seen = fn(
-            state, nbrs, params, t_end_arr, dt_min_arr)
-        status = int(status)
-        stats.run_s += _time.perf_counter() - t0
-        bad_step, bad_particle, detail = int(bad_step), int(bad_particle), int(detail)
-        # An h solve that fails on non-finite values is not worth retrying.
-        if status & NONFINITE and not status & (NEIGHBOR_OVERFLOW | H_BEYOND_LIST):
-            status &= ~H_NOT_CONVERGED
-        if status & NEIGHBOR_OVERFLOW:  # missing pairs can cause the h flags: grow first
-            status &= ~(H_BEYOND_LIST | H_NOT_CONVERGED)
-        recoverable = [(bit, fix) for bit, fix in RECOVERY if status & bit]
-        if recoverable:
-            retries += 1
-            stats.retried_chunks += 1
-            if retries > max_retries:
-                raise fail("neighbors" if status & ~H_NOT_CONVERGED else "h_solve",
-                           f"recoverable trouble (status {status}) persisted after "
-                           f"{max_retries} retries at step {bad_step}", bad_step,
-                           bad_particle, new_state)
-            stats.recovered_at.append((bad_step, status, detail))
-            ctx["state"], ctx["frozen"] = state, new_state
-            try:
-                for _, fix in recoverable:
-                    fix(ctx, status, detail)
-                _reallocate(ctx)
-            except _Fatal as err:
-                raise fail(err.cause, f"{err.what} at step {bad_step}", bad_step,
-                           bad_particle, new_state) from None
-            except ValueError as err:  # the box cannot hold what the state now needs
-                raise fail("h_too_large", f"h grew past what the box allows at step "
-                           f"{bad_step} (particle {bad_particle}): {err}", bad_step,
-                           bad_particle, new_state) from None
-            continue  # run the chunk again from its start
-        for bit, cause, what in FATAL:
-            if status & bit:
-                raise fail(cause, f"{what} at step {bad_step}, particle {bad_particle}; the "
-                           f"last good state is step {bad_step - 1} at t = "
-                           f"{float(new_state.time):.6g}", bad_step, bad_particle, new_state)
-        if int(new_state.step) == int(state.step):
-            raise fail("stalled", f"a chunk made no progress at t = {float(state.time):.9g} "
-                       f"< t_end = {t_stop}", int(state.step), None, state)
-        retries = 0
-        state = new_state
-        stats.list_builds += int(new_nbrs.builds) - int(nbrs.builds)
-        ctx["nbrs"] = nbrs = new_nbrs
-        stats.chunks += 1
-        if save_frames:
-            fields, bits = seen
-            frames.append(frame_of(state, fields if not int(bits) else
-                                   observe_at(state, nbrs, params)))
-        if progress is not None:
-            progress(state)
-        if float(state.time) < t_stop and _worth_resizing(ctx, state, nbrs, stats, t_stop):
-            search, nbrs = allocate(ctx["physics"], state.particles.position,
-                                    state.particles.smoothing_length, ctx["settings"],
-                                    previous=ctx["search"], margin=ctx["margin"])
-            ctx["search"], ctx["nbrs"] = search, nbrs
-            stats.resizes += 1
-            stats.list_builds += 1
+    targets = [t_stop] if marks is None else [
+        float(jnp.asarray(t, dtype)) for t in marks if t < t_end] + [t_stop]
+    for target in targets:
+        t_end_arr = jnp.asarray(target, dtype)
+        seen = None
+        while float(state.time) < target:
+            state, seen, retries = _advance(state, params, ctx, stats, get_chunk, t_end_arr,
+                                            dt_min_arr, max_steps, max_retries, fail,
+                                            retries, t_stop, take if marks is None else None,
+                                            observe_at, progress)
+        if marks is not None and (not frames or frames[-1]["step"] != int(state.step)):
+            fields, bits = seen if seen is not None else (None, 1)
+            take(frame_of(state, fields if not int(bits) else
+                          observe_at(state, ctx["nbrs"], params)))
     physics, search, nbrs = ctx["physics"], ctx["search"], ctx["nbrs"]
     stats.steps = int(state.step)
     stats.neighbor_capacity = int(nbrs.idx.shape[1])
     stats.list_info = list_stats(search, nbrs, nbrs.h)
     if not frames or frames[-1]["step"] != int(state.step):
-        frames.append(frame_of(state, observe_at(state, nbrs, params)))
+        last = frame_of(state, observe_at(state, nbrs, params))
+        if on_frame is not None:
+            take(last)
+        else:
+            frames.append(last)  # the final frame, kept even without save_frames
     return RunResult(final=state, frames=frames, stats=stats, physics=physics, search=search,
                      nbrs=nbrs)
+
+
+def _advance(state, params, ctx, stats, get_chunk, t_end_arr, dt_min_arr, max_steps,
+             max_retries, fail, retries, t_stop, take, observe_at, progress):
+    """One chunk towards ``t_end_arr`` and what follows from its status bits: ``(state,
+    observed, retries)``; a recoverable chunk returns the state it started from."""
+    if int(state.step) >= max_steps:
+        raise fail("max_steps", f"stopped after max_steps = {max_steps} steps at t = "
+                   f"{float(state.time):.6g} < t_end = {t_stop}", int(state.step), None,
+                   state)
+    physics, search, nbrs = ctx["physics"], ctx["search"], ctx["nbrs"]
+    fn = get_chunk(physics, search, nbrs)
+    t0 = _time.perf_counter()
+    new_state, new_nbrs, status, bad_step, bad_particle, detail, seen = fn(
+        state, nbrs, params, t_end_arr, dt_min_arr)
+    status = int(status)
+    stats.run_s += _time.perf_counter() - t0
+    bad_step, bad_particle, detail = int(bad_step), int(bad_particle), int(detail)
+    # An h solve that fails on non-finite values is not worth retrying.
+    if status & NONFINITE and not status & (NEIGHBOR_OVERFLOW | H_BEYOND_LIST):
+        status &= ~H_NOT_CONVERGED
+    if status & NEIGHBOR_OVERFLOW:  # missing pairs can cause the h flags: grow first
+        status &= ~(H_BEYOND_LIST | H_NOT_CONVERGED)
+    recoverable = [(bit, fix) for bit, fix in RECOVERY if status & bit]
+    if recoverable:
+        retries += 1
+        stats.retried_chunks += 1
+        if retries > max_retries:
+            raise fail("neighbors" if status & ~H_NOT_CONVERGED else "h_solve",
+                       f"recoverable trouble (status {status}) persisted after "
+                       f"{max_retries} retries at step {bad_step}", bad_step,
+                       bad_particle, new_state)
+        stats.recovered_at.append((bad_step, status, detail))
+        ctx["state"], ctx["frozen"] = state, new_state
+        try:
+            for _, fix in recoverable:
+                fix(ctx, status, detail)
+            _reallocate(ctx)
+        except _Fatal as err:
+            raise fail(err.cause, f"{err.what} at step {bad_step}", bad_step,
+                       bad_particle, new_state) from None
+        except ValueError as err:  # the box cannot hold what the state now needs
+            raise fail("h_too_large", f"h grew past what the box allows at step "
+                       f"{bad_step} (particle {bad_particle}): {err}", bad_step,
+                       bad_particle, new_state) from None
+        return state, None, retries  # run the chunk again from its start
+    for bit, cause, what in FATAL:
+        if status & bit:
+            raise fail(cause, f"{what} at step {bad_step}, particle {bad_particle}; the "
+                       f"last good state is step {bad_step - 1} at t = "
+                       f"{float(new_state.time):.6g}", bad_step, bad_particle, new_state)
+    if int(new_state.step) == int(state.step):
+        raise fail("stalled", f"a chunk made no progress at t = {float(state.time):.9g} "
+                   f"< t_end = {t_stop}", int(state.step), None, state)
+    retries = 0
+    state = new_state
+    stats.list_builds += int(new_nbrs.builds) - int(nbrs.builds)
+    ctx["nbrs"] = nbrs = new_nbrs
+    stats.chunks += 1
+    if take is not None:
+        fields, bits = seen
+        take(frame_of(state, fields if not int(bits) else observe_at(state, nbrs, params)))
+    if progress is not None:
+        progress(state)
+    if float(state.time) < t_stop and _worth_resizing(ctx, state, nbrs, stats, t_stop):
+        search, nbrs = allocate(ctx["physics"], state.particles.position,
+                                state.particles.smoothing_length, ctx["settings"],
+                                previous=ctx["search"], margin=ctx["margin"])
+        ctx["search"], ctx["nbrs"] = search, nbrs
+        stats.resizes += 1
+        stats.list_builds += 1
+    return state, seen, retries
+

@@ -20,13 +20,13 @@ import jax
 import numpy as np
 
 from .api import RUN_OPTIONS, _num, _split_options, _to_physical, summarize
-from .batch import MemberFailure, run_batch
+from .batch import ENSEMBLE_NEIGHBORS, MemberFailure, run_batch
 from .driver import RunStats
 from .io.hdf5 import write_ensemble
 from .neighbors import NeighborSettings
 from .sampling import Vary, parse_vary, sample_members
 from .scenes import SCENES, Scene, make_scene, scene_parameters
-from .scenes.base import PHYSICS_OPTIONS
+from .scenes.base import PHYSICS_OPTIONS, _coerce
 from .state import Particles
 
 ENSEMBLE_JSON = "ensemble.json"
@@ -82,10 +82,11 @@ def perturb_positions(particles: Particles, scene: Scene, amplitude: float,
     moved = pos + amplitude * spacing[:, None] * rng.uniform(-1.0, 1.0, pos.shape)
     for k, side in enumerate(physics.boundary):
         L = physics.box[k]
-        if side == "periodic":
+        lo, hi = side
+        if lo == "periodic":
             moved[:, k] = np.mod(moved[:, k], L)
+            moved[:, k] = np.where(moved[:, k] >= L, 0.0, moved[:, k])  # -1e-18 mod L = L
         else:
-            lo, hi = side
             if lo == "wall":
                 moved[:, k] = np.maximum(moved[:, k], 1e-9 * L)
             if hi == "wall":
@@ -102,7 +103,7 @@ def member_scenes(scene: str, members: int | None, vary=None, sampling: str = "g
 
     Member ``i`` takes its sampled values of the varied keys, the scene's ``seed``
     parameter ``seed + i`` (where the scene has one and it is not varied), and, with
-    ``perturb > 0``, positions jittered by ``perturb`` spacings (seeded by ``(seed, i)``).
+    ``perturb > 0``, positions jittered by ``perturb`` spacings (seeded by ``seed + i``).
     Members must share the particle count and the static physics.
     """
     if isinstance(scene, Scene):
@@ -137,7 +138,7 @@ def member_scenes(scene: str, members: int | None, vary=None, sampling: str = "g
         except ValueError as err:
             raise ValueError(f"member {i} ({_describe(vals)}): {err}") from None
         if perturb:
-            rng = np.random.default_rng([int(seed), i])
+            rng = np.random.default_rng(int(seed) + i)
             sc = replace(sc, particles=perturb_positions(sc.particles, sc, perturb, rng))
         scenes.append(sc)
         values.append(vals)
@@ -246,7 +247,7 @@ def ensemble(scene: str = "sod", *, members: int | None = None, vary=None,
         if float(sc.t_end) != t_final:
             raise ValueError(f"member {i} has t_end {sc.t_end} and member 0 {t_final}: "
                              f"members share the end time")
-    base = NeighborSettings()
+    base = ENSEMBLE_NEIGHBORS
     neighbor = NeighborSettings(
         capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
                                  float, base.capacity_multiplier),
@@ -254,7 +255,8 @@ def ensemble(scene: str = "sod", *, members: int | None = None, vary=None,
                            base.cutoff_margin),
         skin=_num("skin", run_kw.get("skin"), float, base.skin),
         method=run_kw.get("neighbor_method", base.method),
-        compact=run_kw.get("compact", base.compact))
+        compact=run_kw.get("compact", base.compact),
+        blast=bool(_coerce("blast", run_kw.get("blast", base.blast), base.blast)))
     fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
     chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)
     max_steps = _num("max_steps", run_kw.get("max_steps"), int, 10_000_000)

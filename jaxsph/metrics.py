@@ -72,9 +72,11 @@ def totals(frame: dict) -> dict:
             "energy": float(kinetic + thermal)}
 
 
-def conservation(frames: list[dict], gamma: float) -> dict:
-    """Mass, momentum and energy conservation over the saved frames."""
-    t = [totals(f) for f in frames]
+def conservation(frames: list[dict], gamma: float, every: list[dict] | None = None) -> dict:
+    """Mass, momentum and energy conservation over the saved frames (or over ``every``,
+    the :func:`totals` of frames that were streamed to disk; ``frames`` then needs only the
+    first)."""
+    t = every if every is not None else [totals(f) for f in frames]
     first, last = t[0], t[-1]
     scale = max(x["momentum_abs"] for x in t)
     if scale == 0.0:

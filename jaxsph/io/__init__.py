@@ -1,5 +1,5 @@
-"""File output: HDF5 snapshots."""
+"""File output: HDF5 snapshots, frame series and ensembles."""
 
-from .hdf5 import read_snapshot, write_snapshot
+from .hdf5 import FrameWriter, read_frames, read_snapshot, write_ensemble, write_snapshot
 
-__all__ = ["read_snapshot", "write_snapshot"]
+__all__ = ["FrameWriter", "read_frames", "read_snapshot", "write_ensemble", "write_snapshot"]

@@ -77,3 +77,66 @@ def write_ensemble(path: str | Path, frames: list[dict], *, box, origin,
             f.attrs[k] = v
     tmp.replace(path)
     return path
+
+
+class FrameWriter:
+    """Appends frames to one HDF5 time series as a run goes (``frames.h5``).
+
+    Datasets grow along their first axis: ``time`` and ``step`` ``[T]``, ``position`` and
+    ``velocity`` ``[T, n, dim]`` (positions physical), ``density``, ``pressure``,
+    ``internal_energy`` and ``smoothing_length`` ``[T, n]``; ``mass`` ``[n]`` once. The file
+    is flushed after every frame, so a run that stops keeps what it has written.
+    """
+
+    SERIES = ("position", "velocity", "density", "pressure", "internal_energy",
+              "smoothing_length")
+
+    def __init__(self, path: str | Path, *, box, origin, gamma: float):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.origin = np.asarray(origin, np.float64)
+        self.file = h5py.File(self.path, "w")
+        self.file.attrs["box"] = np.asarray(box, np.float64)
+        self.file.attrs["origin"] = self.origin
+        self.file.attrs["gamma"] = float(gamma)
+        self.count = 0
+
+    def __call__(self, frame: dict) -> None:
+        f = self.file
+        if self.count == 0:
+            f.attrs["dim"] = int(np.asarray(frame["position"]).shape[1])
+            f.create_dataset("mass", data=np.asarray(frame["mass"]))
+            f.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64)
+            f.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64)
+            for name in self.SERIES:
+                data = np.asarray(frame[name])
+                f.create_dataset(name, shape=(0,) + data.shape, maxshape=(None,) + data.shape,
+                                 dtype=data.dtype, chunks=(1,) + data.shape)
+        k = self.count
+        for name in ("time", "step"):
+            f[name].resize((k + 1,))
+            f[name][k] = frame[name]
+        for name in self.SERIES:
+            data = np.asarray(frame[name])
+            if name == "position":
+                data = data + self.origin.astype(data.dtype)[None, :]
+            f[name].resize((k + 1,) + data.shape)
+            f[name][k] = data
+        self.count += 1
+        f.attrs["frames"] = self.count
+        f.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def read_frames(path: str | Path) -> list[dict]:
+    """The frames of a ``frames.h5`` (physical positions), one dict per frame."""
+    with h5py.File(path, "r") as f:
+        mass = f["mass"][...]
+        out = []
+        for k in range(f["time"].shape[0]):
+            frame = {name: f[name][k] for name in FrameWriter.SERIES}
+            frame.update(time=float(f["time"][k]), step=int(f["step"][k]), mass=mass)
+            out.append(frame)
+    return out
