@@ -7,7 +7,7 @@ Two flows, in one process, each way compiled before it is timed:
 - ``kh``: the 2-D Kelvin-Helmholtz scene at ``--kh-n`` (about 4000 particles at 48), its
   seeded mode's amplitude spread over [0.005, 0.02], ``--kh-steps`` steps.
 
-Three ways to run the members:
+Two levels. ``pure``: three ways to run the members with the pure functions:
 
 - loop: ``jax.jit`` of one :func:`jaxsph.simulate` run, called once per member (the first
   ``--loop-members`` are timed; the time per member does not depend on their number);
@@ -15,12 +15,14 @@ Three ways to run the members:
   a ``lax.cond`` that vmap turns into a ``select``: every list is built every step);
 - ensemble: :func:`jaxsph.simulate_ensemble`, one rebuild decision for the batch.
 
-Each is timed with two neighbour-list settings: the engine's defaults and the ensemble's
-(:data:`jaxsph.batch.ENSEMBLE_NEIGHBORS`: a cell list and a larger skin and h margin). The
-lists are sized with room (capacity multiplier 2) and every run's status is checked: a
-row whose lists overflowed is marked, not hidden. Reports the median per-member wall time
-of ``--repeats`` runs and the ratios to the loop at the same settings and at the engine's
-defaults. Usage::
+with the engine's list settings, sized with room (capacity multiplier 2), and every run's
+status checked (nothing re-allocates here: a row whose lists overflowed is marked, not
+hidden). ``driver``: the checked drivers that recover from overflow, a loop of
+:func:`jaxsph.run_particles` against :func:`jaxsph.batch.run_batch`, with the engine's list
+settings and with the ensemble's (:data:`jaxsph.batch.ENSEMBLE_NEIGHBORS`: a cell list and a
+larger skin and h margin; capacity multiplier 2). Reports the median
+per-member wall time of ``--repeats`` runs and the ratios to the loop at the same settings
+and at the engine's defaults. Usage::
 
     python benchmarks/bench_ensemble.py [--members 64 256] [--kh-members 16] [--repeats 3]
 """
@@ -36,7 +38,7 @@ import numpy as np
 from _common import machine, table, write_json
 
 import jaxsph
-from jaxsph.batch import ENSEMBLE_NEIGHBORS, batch_lists, stack
+from jaxsph.batch import ENSEMBLE_NEIGHBORS, _fitting, batch_lists, run_batch, stack
 from jaxsph.integrate import simulation_status
 from jaxsph.neighbors import NeighborSettings
 from jaxsph.scenes.base import make_scene
@@ -88,7 +90,7 @@ def measure(flow: str, m: int, label: str, args) -> dict:
     status = [simulation_status(*jax.tree.map(lambda x, i=i: x[i], (state, nb_out)), search,
                                 physics) for i in range(m)]
     one_state, one_nb = loop_fn(*member(0))
-    row = {"flow": flow, "settings": label, "members": m,
+    row = {"flow": flow, "level": "pure", "settings": label, "members": m,
            "particles": int(batch.position.shape[1]), "steps": steps,
            "builds": int(np.asarray(nb_out.builds)[0] - np.asarray(nbrs_b.builds)[0]),
            "slots": int(nbrs_b.idx.shape[-1]),
@@ -108,6 +110,40 @@ def measure(flow: str, m: int, label: str, args) -> dict:
     return row
 
 
+def measure_driver(flow: str, m: int, label: str, args) -> dict:
+    """The checked host drivers, which recover from overflow: a loop of
+    :func:`jaxsph.run_particles` against :func:`jaxsph.batch.run_batch` (their run time,
+    compiling excluded; the same fixed steps to the same end time)."""
+    physics, particles, params, steps, dt = members_of(flow, m, args)
+    settings = _fitting(physics, particles[0], SETTINGS[label])  # cells where they fit
+    t_end = steps * dt
+    kw = dict(fixed_dt=dt, chunk_steps=steps, neighbor=settings)
+    k = min(args.loop_members, m)
+    loop = []
+    for i in range(k + 1):  # the first compiles
+        r = jaxsph.run_particles(particles[i % m], params[i % m], physics, t_end,
+                                 save_frames=False, **kw)
+        loop.append(r.stats.run_s)
+    loop_s = float(np.median(loop[1:]))
+    batch = []
+    for _ in range(args.repeats):
+        b = run_batch(particles, params, physics, t_end, **kw)
+        batch.append(b.stats.run_s / m)
+    ens_s = float(np.median(batch))
+    row = {"flow": flow, "level": "driver", "settings": label, "members": m,
+           "particles": int(np.asarray(particles[0].position).shape[0]), "steps": steps,
+           "builds": b.stats.list_builds, "slots": b.stats.neighbor_capacity,
+           "loop_ms": 1e3 * loop_s, "ensemble_ms": 1e3 * ens_s,
+           "ensemble_vs_loop": loop_s / ens_s,
+           "status": "ok" if not b.failures else f"failed {sorted(b.failures)}",
+           "retried_chunks": b.stats.retried_chunks,
+           "max_position_difference": float(np.max(np.abs(
+               np.asarray(b.final.particles.position[(k - 1) % m])
+               - np.asarray(r.final.particles.position))))}
+    print(row, flush=True)
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--members", type=int, nargs="+", default=[64, 256])
@@ -122,17 +158,25 @@ def main() -> None:
     ap.add_argument("--loop-members", type=int, default=8)
     ap.add_argument("--vmap-max", type=int, default=64,
                     help="time the plain vmap only up to this many members (0: never)")
+    ap.add_argument("--levels", nargs="+", default=["pure", "driver"],
+                    choices=["pure", "driver"],
+                    help="pure: simulate against simulate_ensemble (engine settings, lists "
+                    "sized with room); driver: the checked drivers, both list settings")
     args = ap.parse_args()
     rows = []
     for flow, counts in (("sod", args.members), ("kh", args.kh_members)):
         for m in counts:
-            for label in SETTINGS:
-                rows.append(measure(flow, m, label, args))
+            if "pure" in args.levels:
+                rows.append(measure(flow, m, "engine", args))
+            if "driver" in args.levels:
+                for label in SETTINGS:
+                    rows.append(measure_driver(flow, m, label, args))
     for r in rows:  # against the loop at the engine's default settings
         base = next(x for x in rows if x["flow"] == r["flow"] and x["members"] == r["members"]
-                    and x["settings"] == "engine")
+                    and x["settings"] == "engine" and x["level"] == r["level"])
         r["ensemble_vs_default_loop"] = base["loop_ms"] / r["ensemble_ms"]
-    cols = [("flow", "flow", ""), ("particles", "n", ""), ("members", "M", ""),
+    cols = [("flow", "flow", ""), ("level", "level", ""), ("particles", "n", ""),
+            ("members", "M", ""),
             ("settings", "lists", ""), ("slots", "K", ""), ("builds", "builds", ""),
             ("loop_ms", "loop ms/member", ".1f"), ("ensemble_ms", "ensemble ms/member", ".1f"),
             ("ensemble_vs_loop", "ens/loop", ".2f"),

@@ -95,6 +95,7 @@ def test_layout_metadata_and_statistics(kh_dataset):
     assert np.max(np.abs(trajs[0][0] - trajs[1][0])) > 1e-4
 
 
+@pytest.mark.slow
 def test_resume_after_kill_is_identical(kh_dataset, tmp_path):
     """Killed with SIGKILL once the first batch's trajectories are on disk, the same
     command resumes and ends with files equal, dataset by dataset, to the uninterrupted

@@ -37,7 +37,8 @@ def test_batch_recovers_for_all_and_reports_a_failed_member():
     its last good state, and the others finish."""
     p_left = (1.0, 2.0, 1e4, 0.5)
     alphas = (1.0, 0.5, 1.0, 1.5)
-    scenes = [make_scene("sod", n=200, p_left=p, alpha=a) for p, a in zip(p_left, alphas)]
+    scenes = [make_scene("sod", n=200, p_left=p, alpha=a)
+              for p, a in zip(p_left, alphas, strict=True)]
     physics = scenes[0].physics
     tight = NeighborSettings(capacity_multiplier=1.0)
     kw = dict(fixed_dt=2e-4, chunk_steps=50, neighbor=tight)
@@ -122,8 +123,8 @@ def test_ensemble_api_files_and_single_run_figures(tmp_path):
 def test_perturbed_members_differ_by_seed():
     """Each member's initial positions move by at most ``perturb`` spacings of its own
     particle, differently for each member, and the same again for the same seed."""
-    a = jaxsph.ensemble("sod", members=2, perturb=0.2, seed=5, n=100, t_end=0.01)
-    b = jaxsph.ensemble("sod", members=2, perturb=0.2, seed=5, n=100, t_end=0.01)
+    a = jaxsph.ensemble("sod", members=2, perturb=0.2, seed=5, n=100, t_end=0.002)
+    b = jaxsph.ensemble("sod", members=2, perturb=0.2, seed=5, n=100, t_end=0.002)
     base = make_scene("sod", n=100)
     x = np.asarray(base.particles.position[:, 0]) + base.origin[0]
     spacing = np.asarray(base.particles.smoothing_length) / base.physics.eta_h
@@ -181,6 +182,7 @@ print(json.dumps({"diff": diff, "failed": sorted(four.failures), "one_failed":
 """
 
 
+@pytest.mark.slow
 def test_member_axis_sharded_over_four_host_devices():
     """Six members over 4 forced host devices (padded to 8): the same states as on one
     device, the same failed member."""
@@ -199,6 +201,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_make_the_ensemble_of_one(tmp_path):
     """``jaxsph ensemble --coordinator ... --num-processes 2 --process-id K`` on localhost
     (jax.distributed, CPU collectives): process 0 writes the ensemble both computed, equal
@@ -212,7 +215,7 @@ def test_two_processes_make_the_ensemble_of_one(tmp_path):
         "--num-processes", "2", "--process-id", str(k)], cwd=ROOT, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for k in range(2)]
     outs = [p.communicate(timeout=600) for p in procs]
-    for p, (o, e) in zip(procs, outs):
+    for p, (_, e) in zip(procs, outs, strict=True):
         assert p.returncode == 0, e[-3000:]
     assert "2 process(es)" in outs[0][0]
     single = subprocess.run([sys.executable] + common + ["--out", str(tmp_path / "one")],
