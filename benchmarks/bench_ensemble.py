@@ -138,7 +138,7 @@ def measure_driver(flow: str, m: int, label: str, args) -> dict:
            "status": "ok" if not b.failures else f"failed {sorted(b.failures)}",
            "retried_chunks": b.stats.retried_chunks,
            "max_position_difference": float(np.max(np.abs(
-               np.asarray(b.final.particles.position[(k - 1) % m])
+               np.asarray(b.final.particles.position[k % m])
                - np.asarray(r.final.particles.position))))}
     print(row, flush=True)
     return row
