@@ -4,7 +4,7 @@ Two flows, in one process, each way compiled before it is timed:
 
 - ``sod``: 1-D Sod (gamma 1.4, about 400 particles in the tube, 810 in the mirrored box),
   ``--steps`` steps of a fixed ``--dt``, alpha spread over [0.2, 2] with beta = 2 alpha;
-- ``kh``: the 2-D Kelvin-Helmholtz scene at ``--kh-n`` (about 4000 particles at 48), its
+- ``kh``: the 2-D Kelvin-Helmholtz scene at ``--kh-n`` (4096 particles at the default 64), its
   seeded mode's amplitude spread over [0.005, 0.02], ``--kh-steps`` steps.
 
 Two levels. ``pure``: three ways to run the members with the pure functions:
@@ -146,12 +146,12 @@ def measure_driver(flow: str, m: int, label: str, args) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--members", type=int, nargs="+", default=[64, 256])
+    ap.add_argument("--members", type=int, nargs="*", default=[64, 256])
     ap.add_argument("--n", type=int, default=405, help="Sod: particles in the tube")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--dt", type=float, default=4e-4)
     ap.add_argument("--kh-members", type=int, nargs="*", default=[16])
-    ap.add_argument("--kh-n", type=int, default=48)
+    ap.add_argument("--kh-n", type=int, default=64)
     ap.add_argument("--kh-steps", type=int, default=50)
     ap.add_argument("--kh-dt", type=float, default=1e-3)
     ap.add_argument("--repeats", type=int, default=3)

@@ -41,10 +41,18 @@ from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate
 from .state import Params, Particles, Physics
 
 ENSEMBLE_NEIGHBORS = NeighborSettings(cutoff_margin=1.3, skin=0.3, method="cell")
-"""The list settings of :func:`run_batch` unless told otherwise: more room for h to grow
-and particles to move than a single run's (``benchmarks/bench_ensemble.py``), since a batch
-rebuilds every member's list whenever any one member needs it, and a cell list even where
-a single run would test every pair (a box too small for cells falls back to that)."""
+"""The list settings of a 1-D batch unless told otherwise: more room for h to grow and
+particles to move than a single run's, and a cell list even where a single run would test
+every pair (a box too small for cells falls back to that). Measured with
+``benchmarks/bench_ensemble.py`` (Sod, 810 particles, 64 members): 46 list builds in 200
+steps instead of 99, 231 ms per member instead of 594. In 2-D the larger reach cost more
+than the builds it saved (Kelvin-Helmholtz, 4096 particles: 3669 against 3025 ms per
+member), so batches of 2-D and 3-D members keep the engine's settings."""
+
+
+def ensemble_neighbors(dim: int) -> NeighborSettings:
+    """The default list settings of a batch of ``dim``-dimensional members."""
+    return ENSEMBLE_NEIGHBORS if dim == 1 else NeighborSettings()
 
 
 def stack(trees: Sequence):
@@ -80,7 +88,7 @@ def batch_lists(particles: Sequence[Particles], params: Sequence[Params], physic
     if len(params) != len(particles):
         raise ValueError(f"got {len(particles)} members' particles but {len(params)} "
                          f"members' params")
-    settings = _fitting(physics, particles[0], settings or ENSEMBLE_NEIGHBORS)
+    settings = _fitting(physics, particles[0], settings or ensemble_neighbors(physics.dim))
     ready = []
     for k, (p, q) in enumerate(zip(particles, params, strict=True)):
         try:
@@ -210,7 +218,7 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     if marks and not (marks[0] > 0 and marks[-1] <= t_end):
         raise ValueError(f"save_times must lie in (0, t_end = {t_end}], got {marks[0]:g} .. "
                          f"{marks[-1]:g}")
-    settings = _fitting(physics, particles[0], neighbor or ENSEMBLE_NEIGHBORS)
+    settings = _fitting(physics, particles[0], neighbor or ensemble_neighbors(physics.dim))
     stats = RunStats()
     t_setup = _time.perf_counter()
     devices = list(jax.local_devices() if devices is None else devices)

@@ -53,7 +53,7 @@ import h5py
 import numpy as np
 
 from .api import RUN_OPTIONS, _num, _split_options
-from .batch import ENSEMBLE_NEIGHBORS, run_batch
+from .batch import ensemble_neighbors, run_batch
 from .ensemble_api import member_scenes
 from .neighbors import NeighborSettings
 from .scenes import SCENES
@@ -201,7 +201,7 @@ def dataset(scene: str, *, members: int | None = None, out: str | Path, vary=Non
     t_final = float(first.t_end)
     save_dt = t_final / (frames - 1)
     run_kw = SCENES[scene].run_defaults | run_kw
-    base = ENSEMBLE_NEIGHBORS
+    base = ensemble_neighbors(physics.dim)
     neighbor = NeighborSettings(
         capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
                                  float, base.capacity_multiplier),

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 from .api import RUN_OPTIONS, _num, _split_options, _to_physical, summarize
-from .batch import ENSEMBLE_NEIGHBORS, MemberFailure, run_batch
+from .batch import MemberFailure, ensemble_neighbors, run_batch
 from .driver import RunStats
 from .io.hdf5 import write_ensemble
 from .neighbors import NeighborSettings
@@ -247,7 +247,7 @@ def ensemble(scene: str = "sod", *, members: int | None = None, vary=None,
         if float(sc.t_end) != t_final:
             raise ValueError(f"member {i} has t_end {sc.t_end} and member 0 {t_final}: "
                              f"members share the end time")
-    base = ENSEMBLE_NEIGHBORS
+    base = ensemble_neighbors(physics.dim)
     neighbor = NeighborSettings(
         capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
                                  float, base.capacity_multiplier),
