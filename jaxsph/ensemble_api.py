@@ -42,7 +42,8 @@ class EnsembleResult:
         values: every member's values of the varied keys (and its seed where the scene
             has one).
         frames: per member, the frames saved (physical positions): the start, each save
-            time and the end (a failed member's at its last good state).
+            time and the end (a failed member's at its last good state). Across several
+            processes, only this process's members (the summaries and the files hold all).
         summaries: per member, the numbers of a run's ``summary.json`` (L1 against the
             reference, conservation) plus ``member``, ``values`` and ``status``.
         summary: the whole ensemble (``ensemble.json``).
