@@ -61,6 +61,27 @@ def _num(name, value, kind=float, default=None):
     return kind(value)
 
 
+def neighbor_settings(run_kw: dict, base: NeighborSettings) -> NeighborSettings:
+    """The list settings of the run options in ``run_kw``, ``base`` for those not given."""
+    return NeighborSettings(
+        capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
+                                 float, base.capacity_multiplier),
+        cutoff_margin=_num("cutoff_margin", run_kw.get("cutoff_margin"), float,
+                           base.cutoff_margin),
+        skin=_num("skin", run_kw.get("skin"), float, base.skin),
+        method=run_kw.get("neighbor_method", base.method),
+        compact=run_kw.get("compact", base.compact),
+        blast=bool(_coerce("blast", run_kw.get("blast", base.blast), base.blast)))
+
+
+def run_numbers(run_kw: dict) -> tuple:
+    """``(fixed_dt, chunk_steps, max_steps, dt_min)`` of the run options in ``run_kw``."""
+    return (_num("fixed_dt", run_kw.get("fixed_dt"), float),
+            _num("chunk_steps", run_kw.get("chunk_steps"), int, 100),
+            _num("max_steps", run_kw.get("max_steps"), int, 10_000_000),
+            _num("dt_min", run_kw.get("dt_min"), float))
+
+
 def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
               wall: dict | None = None, totals: list[dict] | None = None) -> dict:
     """The summary dictionary (JSON-ready) of a finished run."""
@@ -165,20 +186,8 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
     physics = replace(scene.physics, precision=precision)
     scene = replace(scene, physics=physics)
     if neighbor is None:
-        base = NeighborSettings()
-        neighbor = NeighborSettings(
-            capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
-                                     float, base.capacity_multiplier),
-            cutoff_margin=_num("cutoff_margin", run_kw.get("cutoff_margin"), float,
-                               base.cutoff_margin),
-            skin=_num("skin", run_kw.get("skin"), float, base.skin),
-            method=run_kw.get("neighbor_method", base.method),
-            compact=run_kw.get("compact", base.compact),
-            blast=bool(_coerce("blast", run_kw.get("blast", base.blast), base.blast)))
-    fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
-    chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)
-    max_steps = _num("max_steps", run_kw.get("max_steps"), int, 10_000_000)
-    dt_min = _num("dt_min", run_kw.get("dt_min"), float)
+        neighbor = neighbor_settings(run_kw, NeighborSettings())
+    fixed_dt, chunk_steps, max_steps, dt_min = run_numbers(run_kw)
     out_dir = Path(out) if out is not None else None
     gamma = float(scene.params.gamma)
 

@@ -23,6 +23,7 @@ from .driver import (
     RunStats,
     _Fatal,
     _more_iterations,
+    check_run_args,
     frame_of,
     make_observer,
     prepare,
@@ -208,12 +209,7 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     rebuild decision, and the batch is padded with idle copies of member 0 to a multiple of
     the device count. Default: every device of this process (``jax.local_devices()``).
     """
-    if not (np.isfinite(t_end) and t_end > 0):
-        raise ValueError(f"t_end must be finite and > 0, got {t_end}")
-    if fixed_dt is not None and not (np.isfinite(fixed_dt) and fixed_dt > 0):
-        raise ValueError(f"fixed_dt must be finite and > 0, got {fixed_dt}")
-    if chunk_steps < 1:
-        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+    check_run_args(t_end, fixed_dt, chunk_steps)
     marks = sorted(float(t) for t in save_times)
     if marks and not (marks[0] > 0 and marks[-1] <= t_end):
         raise ValueError(f"save_times must lie in (0, t_end = {t_end}], got {marks[0]:g} .. "

@@ -52,12 +52,10 @@ from typing import Any
 import h5py
 import numpy as np
 
-from .api import RUN_OPTIONS, _num, _split_options
+from .api import RUN_OPTIONS, _split_options, neighbor_settings, run_numbers
 from .batch import ensemble_neighbors, run_batch
 from .ensemble_api import member_scenes
-from .neighbors import NeighborSettings
 from .scenes import SCENES
-from .scenes.base import _coerce
 
 PARTS = ".parts"
 SPLITS = ("train", "valid", "test")
@@ -201,18 +199,8 @@ def dataset(scene: str, *, members: int | None = None, out: str | Path, vary=Non
     t_final = float(first.t_end)
     save_dt = t_final / (frames - 1)
     run_kw = SCENES[scene].run_defaults | run_kw
-    base = ensemble_neighbors(physics.dim)
-    neighbor = NeighborSettings(
-        capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
-                                 float, base.capacity_multiplier),
-        cutoff_margin=_num("cutoff_margin", run_kw.get("cutoff_margin"), float,
-                           base.cutoff_margin),
-        skin=_num("skin", run_kw.get("skin"), float, base.skin),
-        method=run_kw.get("neighbor_method", base.method),
-        compact=run_kw.get("compact", base.compact),
-        blast=bool(_coerce("blast", run_kw.get("blast", base.blast), base.blast)))
-    fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
-    chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)
+    neighbor = neighbor_settings(run_kw, ensemble_neighbors(physics.dim))
+    fixed_dt, chunk_steps, _, _ = run_numbers(run_kw)
     config = {"format": FORMAT_VERSION, "scene": scene, "members": m, "values": values,
               "overrides": {k: str(v) for k, v in overrides.items()},
               "run": {k: str(v) for k, v in run_kw.items() if k in RUN_OPTIONS},

@@ -284,6 +284,16 @@ FATAL: tuple[tuple[int, str, str], ...] = (
 )
 
 
+def check_run_args(t_end: float, fixed_dt: float | None, chunk_steps: int) -> None:
+    """ValueError for an end time, fixed step or chunk length no run can take."""
+    if not (np.isfinite(t_end) and t_end > 0):
+        raise ValueError(f"t_end must be finite and > 0, got {t_end}")
+    if fixed_dt is not None and not (np.isfinite(fixed_dt) and fixed_dt > 0):
+        raise ValueError(f"fixed_dt must be finite and > 0, got {fixed_dt}")
+    if chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+
+
 def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         fixed_dt: float | None = None, chunk_steps: int = 100, max_steps: int = 10_000_000,
         dt_min: float | None = None, neighbor: NeighborSettings | None = None,
@@ -316,12 +326,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         SimulationError: see :data:`FATAL`, or trouble that persists past ``max_retries``;
             carries the last good state and the frames so far.
     """
-    if not (np.isfinite(t_end) and t_end > 0):
-        raise ValueError(f"t_end must be finite and > 0, got {t_end}")
-    if fixed_dt is not None and not (np.isfinite(fixed_dt) and fixed_dt > 0):
-        raise ValueError(f"fixed_dt must be finite and > 0, got {fixed_dt}")
-    if chunk_steps < 1:
-        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+    check_run_args(t_end, fixed_dt, chunk_steps)
     settings = neighbor or NeighborSettings()
     stats = RunStats()
     t_setup = _time.perf_counter()

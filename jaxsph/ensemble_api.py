@@ -19,14 +19,20 @@ from typing import Any
 import jax
 import numpy as np
 
-from .api import RUN_OPTIONS, _num, _split_options, _to_physical, summarize
+from .api import (
+    RUN_OPTIONS,
+    _split_options,
+    _to_physical,
+    neighbor_settings,
+    run_numbers,
+    summarize,
+)
 from .batch import MemberFailure, ensemble_neighbors, run_batch
 from .driver import RunStats
 from .io.hdf5 import write_ensemble
-from .neighbors import NeighborSettings
 from .sampling import Vary, parse_vary, sample_members
 from .scenes import SCENES, Scene, make_scene, scene_parameters
-from .scenes.base import PHYSICS_OPTIONS, _coerce
+from .scenes.base import PHYSICS_OPTIONS
 from .state import Particles
 
 ENSEMBLE_JSON = "ensemble.json"
@@ -248,20 +254,8 @@ def ensemble(scene: str = "sod", *, members: int | None = None, vary=None,
         if float(sc.t_end) != t_final:
             raise ValueError(f"member {i} has t_end {sc.t_end} and member 0 {t_final}: "
                              f"members share the end time")
-    base = ensemble_neighbors(physics.dim)
-    neighbor = NeighborSettings(
-        capacity_multiplier=_num("capacity_multiplier", run_kw.get("capacity_multiplier"),
-                                 float, base.capacity_multiplier),
-        cutoff_margin=_num("cutoff_margin", run_kw.get("cutoff_margin"), float,
-                           base.cutoff_margin),
-        skin=_num("skin", run_kw.get("skin"), float, base.skin),
-        method=run_kw.get("neighbor_method", base.method),
-        compact=run_kw.get("compact", base.compact),
-        blast=bool(_coerce("blast", run_kw.get("blast", base.blast), base.blast)))
-    fixed_dt = _num("fixed_dt", run_kw.get("fixed_dt"), float)
-    chunk_steps = _num("chunk_steps", run_kw.get("chunk_steps"), int, 100)
-    max_steps = _num("max_steps", run_kw.get("max_steps"), int, 10_000_000)
-    dt_min = _num("dt_min", run_kw.get("dt_min"), float)
+    neighbor = neighbor_settings(run_kw, ensemble_neighbors(physics.dim))
+    fixed_dt, chunk_steps, max_steps, dt_min = run_numbers(run_kw)
     multi = jax.process_count() > 1
     mine = _block(m) if multi else range(m)
     if multi and m < jax.process_count():
