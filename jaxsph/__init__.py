@@ -30,6 +30,7 @@ from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate 
 from .physics import calcforce  # noqa: E402
 from .scenes import SCENES, Scene, make_scene, scene_parameters  # noqa: E402
 from .state import Params, Particles, Physics  # noqa: E402
+from .tuning import TuneError, TuneResult, tune  # noqa: E402
 
 IMPORT_SECONDS = _time.perf_counter() - _IMPORT_T0
 """Wall time of ``import jaxsph`` (jax, jax-md and the package), for the run summary."""
@@ -50,6 +51,8 @@ __all__ = [
     "Scene",
     "SimState",
     "SimulationError",
+    "TuneError",
+    "TuneResult",
     "bootstrap",
     "calcforce",
     "allocate",
@@ -65,4 +68,5 @@ __all__ = [
     "simulate",
     "simulate_ensemble",
     "simulation_status",
+    "tune",
 ]

@@ -1,4 +1,5 @@
-"""Command line: ``jaxsph run SCENE ...``, ``jaxsph ensemble SCENE ...`` and ``jaxsph scenes``.
+"""Command line: ``jaxsph run SCENE ...``, ``jaxsph ensemble SCENE ...``, ``jaxsph tune SCENE ...``,
+``jaxsph dataset SCENE ...``, ``jaxsph export DIR`` and ``jaxsph scenes``.
 
 Bad input is a one-line error and exit code 2; a run that fails (non-finite values, a
 collapsing time step) is a one-line error and exit code 3, with the last good state in
@@ -162,6 +163,37 @@ def cmd_ensemble(args, import_s: float) -> int:
     return 0 if res.summary["ok"] else 3
 
 
+def cmd_tune(args) -> int:
+    from pathlib import Path
+
+    from . import tuning
+
+    overrides = _parse_set(args.set or [])
+    out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}-tune")
+    res = tuning.tune(args.scene, fit=args.fit, target=args.target, loss=args.loss,
+                    times=args.times, optimizer=args.optimizer, learning_rate=args.lr,
+                    iterations=args.iterations, tol=args.tol, n=args.n, t_end=args.t_end,
+                    fixed_dt=args.fixed_dt, checkpoint_every=args.checkpoint_every,
+                    precision=args.precision, out=out, progress=not args.quiet, **overrides)
+    s = res.summary
+    fit = s["fit"]
+    print(f"\n{s['scene']}: {s['loss']} against {s['target']}; {s['optimizer']}, "
+          f"{len(s['iterations'])} iterations ({s['stopped']}), {s['steps_per_run']} steps "
+          f"of {s['fixed_dt']:.4g} per run, {s['wall_s']:.1f} s")
+    print("  start: " + ", ".join(f"{k} {s['before']['params'][k]:.5g}" for k in fit)
+          + f"   loss {s['iterations'][0]['loss']:.4e}")
+    print("  tuned: " + ", ".join(f"{k} {s['tuned'][k]:.5g}" for k in fit)
+          + f"   loss {s['best_loss']:.4e} (iteration {s['best_iteration']})")
+    b, a = s["before"]["l1"], s["after"]["l1"]
+    if b and a:
+        print("checked runs (jaxsph run), L1 against the exact solution:")
+        for k in ("rho", "v", "P", "e"):
+            print(f"  {k:<4} {_fmt(b[k])} -> {_fmt(a[k])} ({a[k] / b[k] - 1:+.1%})")
+    print(f"wrote {out}/tune.json, {out}/tune.png and the tuned run's summary.json, final.h5, "
+          f"profiles.png")
+    return 0
+
+
 def cmd_dataset(args) -> int:
     from . import datasets
 
@@ -209,17 +241,22 @@ def cmd_export(args) -> int:
     return 0
 
 
+def _scene_options(p: argparse.ArgumentParser, set_help: str, out_default: str) -> None:
+    """The options every scene command takes: --n, --t-end, --set, --precision, --out."""
+    p.add_argument("--n", type=int, default=None, help="resolution (the scene's n)")
+    p.add_argument("--t-end", type=float, default=None, help="end time")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--precision", choices=("f32", "f64"), default="f64")
+    p.add_argument("--out", default=None,
+                   help=f"output directory (default {DEFAULT_OUT}/{out_default})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a scene")
     r.add_argument("scene", help="scene name (see 'jaxsph scenes')")
-    r.add_argument("--n", type=int, default=None, help="resolution (the scene's n)")
-    r.add_argument("--t-end", type=float, default=None, help="end time")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a scene parameter or option (repeatable)")
-    r.add_argument("--precision", choices=("f32", "f64"), default="f64")
-    r.add_argument("--out", default=None, help=f"output directory (default {DEFAULT_OUT}/SCENE)")
+    _scene_options(r, "override a scene parameter or option (repeatable)", "SCENE")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--save-every", type=float, default=None, metavar="DT",
                    help="stream a frame every DT in time to DIR/frames.h5")
@@ -236,13 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "perturbations")
     e.add_argument("--perturb", type=float, default=0.0,
                    help="jitter the initial positions by up to this many particle spacings")
-    e.add_argument("--n", type=int, default=None, help="resolution (the scene's n)")
-    e.add_argument("--t-end", type=float, default=None, help="end time")
-    e.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="a scene parameter or option for every member (repeatable)")
-    e.add_argument("--precision", choices=("f32", "f64"), default="f64")
-    e.add_argument("--out", default=None,
-                   help=f"output directory (default {DEFAULT_OUT}/SCENE-ensemble)")
+    _scene_options(e, "a scene parameter or option for every member (repeatable)",
+                   "SCENE-ensemble")
     e.add_argument("--distributed", action="store_true",
                    help="one of several processes: jax.distributed.initialize(), its settings "
                    "detected from the cluster (Slurm, Open MPI, ...) or given below")
@@ -276,6 +308,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a scene parameter or option for every member (repeatable)")
     d.add_argument("--precision", choices=("f32", "f64"), default="f64")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    t = sub.add_parser("tune", help="fit alpha, beta (or gamma) to a target by gradient")
+    t.add_argument("scene", help="scene name (see 'jaxsph scenes')")
+    t.add_argument("--fit", default="alpha,beta",
+                   help="the parameters to fit, comma-separated (alpha, beta, gamma)")
+    t.add_argument("--target", default=None, metavar="FILE",
+                   help="a final.h5 of a finer run (default: the scene's exact solution)")
+    t.add_argument("--loss", default="l1:rho",
+                   help="NORM:FIELD[=W],... with NORM l1 or l2 and FIELD rho, v, P, e")
+    t.add_argument("--times", default=None, metavar="T1,T2,...",
+                   help="loss times (default: the end time); the loss is their mean")
+    t.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam")
+    t.add_argument("--lr", type=float, default=0.05,
+                   help="Adam's learning rate (in softplus-inverse units)")
+    t.add_argument("--iterations", type=int, default=40, help="the step budget")
+    t.add_argument("--tol", type=float, default=1e-4,
+                   help="stop when the loss changes by less than this fraction three times")
+    t.add_argument("--fixed-dt", type=float, default=None,
+                   help="the tuning run's step (default: 0.8 of the shortest chunk-mean "
+                   "step of the checked run at the starting values)")
+    t.add_argument("--checkpoint-every", type=int, default=None,
+                   help="steps per checkpointed chunk (default about sqrt(steps))")
+    _scene_options(t, "a scene parameter or option (alpha, beta: the starting values)",
+                   "SCENE-tune")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
     x = sub.add_parser("export", help="convert a run's frames for ParaView")
     x.add_argument("dir", help="a run's output directory (frames.h5, else final.h5)")
     x.add_argument("--vtu", action="store_true",
@@ -290,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     import jaxsph
     from jaxsph.datasets import DatasetError
     from jaxsph.driver import SimulationError
+    from jaxsph.tuning import TuneError
 
     import_s = jaxsph.IMPORT_SECONDS + (time.perf_counter() - t0)
     if os.environ.get("JAXSPH_COMPILE_CACHE", "0") == "1":
@@ -303,10 +360,12 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_ensemble(args, import_s)
         if args.command == "dataset":
             return cmd_dataset(args)
+        if args.command == "tune":
+            return cmd_tune(args)
         if args.command == "export":
             return cmd_export(args)
         return cmd_run(args, import_s)
-    except (SimulationError, DatasetError) as err:
+    except (SimulationError, DatasetError, TuneError) as err:
         print(f"jaxsph: run failed: {err}", file=sys.stderr)
         return 3
     except ValueError as err:

@@ -179,7 +179,10 @@ def simulate(particles: Particles, params: Params, physics: Physics, search: Nei
 
     Args:
         checkpoint_every: if set, the scan runs in chunks of this many steps, each under
-            ``jax.checkpoint``, so reverse mode stores one state per chunk.
+            ``jax.checkpoint``, so reverse mode stores one state per chunk. A tuple
+            ``(k1, k2, ...)`` nests them: chunks of k1 steps made of checkpointed chunks of
+            k2, ... (``(100, 10, 1)``: one state per 100 steps, per 10 within the chunk being
+            differentiated, and one step's intermediates at a time).
         save_every: if set, also return the states every ``save_every`` steps (stacked).
 
     Returns:
@@ -213,7 +216,22 @@ def simulate_ensemble(particles: Particles, params: Params, physics: Physics,
                        save_every)
 
 
+def _levels(checkpoint_every) -> tuple[int, ...]:
+    """``checkpoint_every`` as a tuple of chunk lengths, outermost first."""
+    if checkpoint_every is None:
+        return ()
+    levels = (checkpoint_every,) if np.ndim(checkpoint_every) == 0 else tuple(checkpoint_every)
+    levels = tuple(int(k) for k in levels)
+    nested = zip(levels[:-1], levels[1:], strict=True)
+    if any(k < 1 for k in levels) or any(a < b for a, b in nested):
+        raise ValueError(f"checkpoint_every must be chunk lengths >= 1, outermost first, "
+                         f"got {checkpoint_every}")
+    return levels
+
+
 def _scan_steps(step, state, nbrs, params, t_end, n_steps, checkpoint_every, save_every):
+    levels = _levels(checkpoint_every)
+
     def body(carry, _):
         s, nb = carry
         return step(s, nb, params, t_end), None
@@ -221,13 +239,17 @@ def _scan_steps(step, state, nbrs, params, t_end, n_steps, checkpoint_every, sav
     def run_steps(carry, k):
         return jax.lax.scan(body, carry, None, length=k)[0]
 
-    def block(carry, k):
-        if checkpoint_every is None:
+    def block(carry, k, levels=levels):
+        """``k`` steps in checkpointed chunks of ``levels[0]`` steps, each of which runs
+        its steps the same way with ``levels[1:]`` (nested checkpoints)."""
+        if not levels:
             return run_steps(carry, k)
-        outer, rest = divmod(k, checkpoint_every)
-        inner = jax.checkpoint(lambda c: run_steps(c, checkpoint_every))
-        carry = jax.lax.scan(lambda c, _: (inner(c), None), carry, None, length=outer)[0]
-        return run_steps(carry, rest) if rest else carry
+        size, inner_levels = levels[0], levels[1:]
+        outer, rest = divmod(k, size)
+        inner = jax.checkpoint(lambda c: block(c, size, inner_levels))
+        if outer:
+            carry = jax.lax.scan(lambda c, _: (inner(c), None), carry, None, length=outer)[0]
+        return block(carry, rest, inner_levels) if rest else carry
 
     carry = (state, nbrs)
     if save_every is None:

@@ -68,6 +68,25 @@ def test_checkpointed_gradient_equals_plain_gradient(sod_small):
     g = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
     g_ck = jax.jit(jax.grad(loss_ck, argnums=(0, 1, 2, 3)))(*args)
     np.testing.assert_allclose(np.asarray(g_ck), np.asarray(g), rtol=1e-12)
+    # nested: chunks of 12 steps made of checkpointed chunks of 4, each step checkpointed
+    loss_nest, _ = _loss_fn(*sod_small, fixed_dt=2e-4, checkpoint_every=(12, 4, 1))
+    g_nest = jax.jit(jax.grad(loss_nest, argnums=(0, 1, 2, 3)))(*args)
+    np.testing.assert_allclose(np.asarray(g_nest), np.asarray(g), rtol=1e-12)
+    with pytest.raises(ValueError, match="outermost first"):
+        jax.grad(_loss_fn(*sod_small, fixed_dt=2e-4, checkpoint_every=(4, 12))[0])(*args)
+
+
+def test_implicit_h_adjoint_equals_the_unrolled_one(sod_small, monkeypatch):
+    """The implicit-function derivative of the h solve against the Newton steps
+    differentiated one by one: equal to the solve's convergence (float64)."""
+    import jaxsph.physics.density as density
+
+    loss, args = _loss_fn(*sod_small, fixed_dt=2e-4)
+    g_implicit = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
+    monkeypatch.setattr(density, "IMPLICIT", False)
+    loss_u, _ = _loss_fn(*sod_small, fixed_dt=2e-4)
+    g_unrolled = jax.jit(jax.grad(loss_u, argnums=(0, 1, 2, 3)))(*args)
+    np.testing.assert_allclose(np.asarray(g_implicit), np.asarray(g_unrolled), rtol=1e-8)
 
 
 def test_simulate_is_vmappable_over_params(sod_small):

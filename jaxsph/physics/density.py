@@ -25,6 +25,7 @@ from ..pairs import PairBlock
 from ..state import Physics
 
 Blocks = tuple[PairBlock, ...]
+IMPLICIT = True  # implicit-function adjoint of the h solve (False: unrolled Newton; for benchmarks)
 
 
 class DensityResult(eqx.Module):
@@ -61,8 +62,13 @@ def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physi
                            iterations: int | None = None) -> tuple[Array, Array, Array, Array]:
     """Newton solve of ``rho_sum(h_a) = m_a (eta_h / h_a)^d`` per particle.
 
-    Starts from ``h0 [n]`` (the last h) and takes a fixed number of Newton steps, so the
-    solve is differentiable by unrolling. Each step is limited to a factor of 2.
+    Starts from ``h0 [n]`` (the last h) and takes a fixed number of Newton steps, each
+    limited to a factor of 2. Its derivative is the implicit function's
+    (``jax.lax.custom_root``): ``dh = -(dg/dh)^-1 dg`` at the solved h, with ``g = rho_sum(h)
+    - m (eta/h)^d``, whose Jacobian in h is diagonal (own-h sums), so the adjoint is one
+    division instead of the reverse pass through every Newton step. The two agree to the
+    solve's residual; with :data:`IMPLICIT` False the Newton steps are differentiated as
+    unrolled (kept for the gradient benchmark).
 
     Returns:
         ``(h, rho, drho_dh, residual)``: ``[n]`` each and the scalar max relative residual.
@@ -81,7 +87,21 @@ def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physi
         h_new = jnp.clip(h - step, 0.5 * h, 2.0 * h)
         return h_new, None
 
-    h, _ = jax.lax.scan(newton, h0, None, length=iterations)
+    def residual_of(h):
+        return _own_sums(pairs, mass, h, kernel, dim)[0] - target(h)
+
+    def solve(_, start):
+        return jax.lax.scan(newton, start, None, length=iterations)[0]
+
+    def tangent_solve(linear, rhs):
+        # d(residual_a)/d(h_b) is diagonal (own-h sums): its diagonal is linear(ones).
+        diag = linear(jnp.ones_like(rhs))
+        return jnp.where(diag > 0, rhs / jnp.where(diag > 0, diag, 1.0), 0.0)
+
+    if IMPLICIT:
+        h = jax.lax.custom_root(residual_of, h0, solve, tangent_solve)
+    else:
+        h, _ = jax.lax.scan(newton, h0, None, length=iterations)
     rho, drho_dh = _own_sums(pairs, mass, h, kernel, dim)
     residual = jnp.max(jnp.abs(rho - target(h)) / rho)
     return h, rho, drho_dh, residual

@@ -164,10 +164,24 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
     row = blk.gather_rows
     mb = jnp.where(blk.mask, mass[j], 0.0)
     h_row = row(h)
+    if physics.formulation == "gradh" and iad is None:
+        pa = P / (omega * rho * rho)
+    else:
+        pa = P / (rho * rho)
+    # The neighbours' fields in one gather: its transpose in reverse mode is one scatter of
+    # [R, K, F] instead of one per field (a scatter costs about the same for any F on CPU).
+    cols = [h, pa] + ([c, rho] if physics.viscosity is not None else [])
+    gathered = jnp.concatenate([jnp.stack(cols, axis=-1), velocity], axis=-1)[j]
+    h_j, pa_j = gathered[..., 0], gathered[..., 1]
+    if physics.viscosity is not None:
+        c_j, rho_j = gathered[..., 2], gathered[..., 3]
+    v_j = gathered[..., len(cols):]
+    if blk.flip is not None:
+        v_j = v_j * blk.flip[:, None, :]
     f_a = kernel.dw_dr_over_r(blk.r, h_row[:, None], dim)  # grad_a W(r_ab, h_a) = dr * f_a
-    f_b = kernel.dw_dr_over_r(blk.r, h[j], dim)
+    f_b = kernel.dw_dr_over_r(blk.r, h_j, dim)
     f_bar = 0.5 * (f_a + f_b)
-    v_ab = row(velocity)[:, None, :] - blk.neighbor_velocity(velocity)
+    v_ab = row(velocity)[:, None, :] - v_j
     vr = jnp.sum(v_ab * blk.dr, axis=-1)
     pressure_force = None
     if iad is not None:
@@ -179,31 +193,28 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
         g_a = _iad_side(jnp.einsum("rij,rkj->rki", row(c_mat), blk.dr), ok_a, blk.dr,
                         kernel.w(blk.r, h_row[:, None], dim), f_a)
         g_b = _iad_side(jnp.einsum("rkij,rkj->rki", c_b, blk.dr), ok[j], blk.dr,
-                        kernel.w(blk.r, h[j], dim), f_b)
-        pa = P / (rho * rho)
+                        kernel.w(blk.r, h_j, dim), f_b)
         pressure_force = -jnp.sum(mb[..., None] * (row(pa)[:, None, None] * g_a
-                                                   + pa[j][..., None] * g_b), axis=1)
+                                                   + pa_j[..., None] * g_b), axis=1)
         coef = jnp.zeros_like(blk.r)
         dedt = row(pa) * jnp.sum(mb * jnp.sum(v_ab * g_a, axis=-1), axis=1)
     elif physics.formulation == "gradh":
-        pa = P / (omega * rho * rho)
-        coef = mb * (row(pa)[:, None] * f_a + pa[j] * f_b)
+        coef = mb * (row(pa)[:, None] * f_a + pa_j * f_b)
         dedt = row(pa) * jnp.sum(mb * f_a * vr, axis=1)
     else:
-        pa = P / (rho * rho)
-        coef = mb * (row(pa)[:, None] + pa[j]) * f_bar
+        coef = mb * (row(pa)[:, None] + pa_j) * f_bar
         dedt = row(pa) * jnp.sum(mb * f_bar * vr, axis=1)
     if physics.viscosity is not None:
-        h_bar = 0.5 * (h_row[:, None] + h[j])
-        c_bar = 0.5 * (row(c)[:, None] + c[j])
-        rho_bar = 0.5 * (row(rho)[:, None] + rho[j])
+        h_bar = 0.5 * (h_row[:, None] + h_j)
+        c_bar = 0.5 * (row(c)[:, None] + c_j)
+        rho_bar = 0.5 * (row(rho)[:, None] + rho_j)
         pi, mu = monaghan_pi(vr, blk.r, c_bar, rho_bar, h_bar, params)
         if switch is not None:
             pi = pi * 0.5 * (row(switch)[:, None] + switch[j])
         pi = jnp.where(blk.mask, pi, 0.0)
         coef = coef + mb * pi * f_bar
         dedt = dedt + 0.5 * jnp.sum(mb * pi * f_bar * vr, axis=1)
-        in_support = blk.mask & (blk.r < kernel.support * jnp.maximum(h_row[:, None], h[j]))
+        in_support = blk.mask & (blk.r < kernel.support * jnp.maximum(h_row[:, None], h_j))
         mu_max = jnp.max(jnp.where(in_support, jnp.abs(mu), 0.0), axis=1)
     else:
         mu_max = jnp.zeros_like(h_row)
