@@ -66,6 +66,7 @@ def test_a_wall_reflects_a_stream_with_the_exact_reflected_shock():
     assert x.min() > -0.5 and 0.5 - x.max() > 0.3 * spacing
 
 
+@pytest.mark.slow
 def test_walls_take_the_pressure_difference_and_conserve_energy():
     """Sod between walls: before any wave reaches a wall, the walls' impulse on the gas is
     (p_left - p_right) t, and total energy is conserved (walls do no work)."""
@@ -82,6 +83,7 @@ def test_walls_take_the_pressure_difference_and_conserve_energy():
     assert res.summary["l1"]["rho"] < 2.0e-3
 
 
+@pytest.mark.slow
 def test_a_particle_that_goes_through_a_wall_stops_the_run_with_the_cause():
     """Cold gas without viscosity feels no wall force (zero pressure): it must be stopped."""
     with pytest.raises(SimulationError) as info:
@@ -113,6 +115,7 @@ def test_open_ends_conserve_mass_momentum_and_energy():
     assert res.summary["l1"]["rho"] < 0.02
 
 
+@pytest.mark.slow
 def test_any_n_gives_exact_densities_with_per_side_masses():
     """n = 401 does not split 8 : 1; the nearest split with per-side masses still gives each
     undisturbed state exactly its density."""
@@ -130,6 +133,7 @@ def test_any_n_gives_exact_densities_with_per_side_masses():
     np.testing.assert_allclose(rho[far_right], 0.125, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_a_density_ratio_of_no_small_integers_runs():
     """Toro's test 5 states (5.99924 : 5.99242), as a user would type them, run to the end."""
     res = jaxsph.run("sod", n=300, rho_left=5.99924, v_left=19.5975, p_left=460.894,

@@ -68,6 +68,12 @@ def test_checkpointed_gradient_equals_plain_gradient(sod_small):
     g = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
     g_ck = jax.jit(jax.grad(loss_ck, argnums=(0, 1, 2, 3)))(*args)
     np.testing.assert_allclose(np.asarray(g_ck), np.asarray(g), rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_nested_checkpoints_give_the_plain_gradient(sod_small):
+    loss, args = _loss_fn(*sod_small, fixed_dt=2e-4)
+    g = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
     # nested: chunks of 12 steps made of checkpointed chunks of 4, each step checkpointed
     loss_nest, _ = _loss_fn(*sod_small, fixed_dt=2e-4, checkpoint_every=(12, 4, 1))
     g_nest = jax.jit(jax.grad(loss_nest, argnums=(0, 1, 2, 3)))(*args)

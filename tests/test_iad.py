@@ -108,6 +108,7 @@ def _numpy_iad_derivatives(pos, vel, e, mass, h, box, gamma):
     return accel, dedt, rho
 
 
+@pytest.mark.slow
 def test_iad_forces_are_those_of_the_formula_with_the_ghosts_written_out():
     box = (1.0, 0.8)
     physics, x, mass, h, search, nbrs, rng = _cloud(2, 12, (("wall", "wall"), "periodic"), 7,

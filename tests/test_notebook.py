@@ -25,6 +25,7 @@ def test_quickstart_notebook_runs():
     assert all(abs(float(g)) > 0 for g in grads)
 
 
+@pytest.mark.slow
 def test_tune_viscosity_notebook_runs(monkeypatch):
     """At its small size (JAXSPH_NOTEBOOK_SMALL=1): the tuned values lower L1(rho) on a
     fresh run."""

@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxsph
 from jaxsph.integrate import NEIGHBOR_OVERFLOW
@@ -87,6 +88,7 @@ def test_a_chunk_observes_its_final_state_as_observe_does():
     np.testing.assert_array_equal(np.asarray(s.derivs.accel), np.asarray(final.derivs.accel))
 
 
+@pytest.mark.slow
 def test_a_full_compacted_block_is_recovered_and_matches_the_list_blocks(monkeypatch):
     """With the physics on compacted pairs sized short (the host's count of them cut to
     60 %), the block fills in the initial h solve, is re-sized there, and the run ends as

@@ -43,7 +43,7 @@ def test_sound_wave_1d_converges_at_second_order():
     assert res.summary["metrics"]["l1_v_relative"] < 0.02
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_sound_wave_travels_in_2d_and_3d(dim):
     """The plane wave crosses the periodic box once and returns: its velocity error is a
     small fraction of the amplitude (a wave that stood still or reversed would be off by
@@ -71,6 +71,7 @@ def test_sound_wave_2d_with_a_wide_kernel_converges_at_second_order():
     _conserves(res, energy_tol=1e-10, momentum_tol=1e-10)
 
 
+@pytest.mark.slow
 def test_sedov_2d_shock_radius_and_profile():
     """A 32^2 blast: the shock within 6 % of the similarity radius (with R = xi0
     (E t^2 / rho0)^(1/4), xi0 = 1.15379 for gamma 5/3 in 2-D), the density behind it within
