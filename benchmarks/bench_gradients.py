@@ -10,7 +10,8 @@ first). Flows: ``sod`` (1-D, ``--sod-n`` particles in the tube, fixed dt 2e-4) a
 ``nested`` (chunks of about steps^(2/3), inside them chunks of about steps^(1/3), each step
 checkpointed) and ``none``. Adjoints of the h solve: ``implicit`` (the engine's) and
 ``unrolled`` (the Newton steps differentiated). The loss is the mean square density at the
-end plus the kinetic energy. Prints a table and writes ``results/gradients.json``. Usage::
+end plus the kinetic energy. Prints a table and writes ``results/gradients.json``
+(``--name``). Usage::
 
     python benchmarks/bench_gradients.py [--steps 100 1000] [--flows sod lattice]
         [--layouts chunks nested] [--adjoints implicit unrolled]
@@ -101,6 +102,7 @@ def main() -> None:
     ap.add_argument("--sod-n", type=int, default=360)
     ap.add_argument("--lattice-n", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--name", default="gradients", help="results/NAME.json")
     ap.add_argument("--case", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--flow", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -139,7 +141,7 @@ def main() -> None:
     for r in rows:
         if "error" in r:
             print(f"failed: {r}")
-    path = write_json("gradients", {"machine": machine(), "args": vars(args), "rows": rows})
+    path = write_json(args.name, {"machine": machine(), "args": vars(args), "rows": rows})
     print(f"wrote {path}")
 
 
