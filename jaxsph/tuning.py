@@ -47,9 +47,7 @@ from . import api, driver
 from .integrate import (
     H_BEYOND_LIST,
     H_NOT_CONVERGED,
-    NEGATIVE_ENERGY,
     NEIGHBOR_OVERFLOW,
-    NONFINITE,
     _levels,
     _scan_steps,
     bootstrap,
@@ -57,6 +55,7 @@ from .integrate import (
     observe,
     simulation_status,
 )
+from .metrics import profile_of
 from .neighbors import NeighborSettings, allocate, make_space
 from .pairs import safe_norm
 from .scenes import SCENES, Scene, make_scene
@@ -279,7 +278,7 @@ class SnapshotTarget:
                              + ", ".join(f"{t:g}" for t in times))
         x = np.asarray(snap["position"], np.float64)
         v = np.asarray(snap["velocity"], np.float64).reshape(x.shape)
-        coord, vel = _profile_np(x, v, scene.profile, scene.center)
+        _, vel = profile_of(x, v, scene.profile, scene.center)
         dtype = physics.dtype
         self.box_position = jnp.asarray(x - np.asarray(scene.origin)[None, :], dtype)
         self.volume = jnp.asarray(np.asarray(snap["mass"]) / np.asarray(snap["density"]), dtype)
@@ -305,12 +304,6 @@ class SnapshotTarget:
 
         q, ok = jax.lax.map(row, pos, batch_size=64)
         return {"rho": q[:, 0], "v": q[:, 1], "P": q[:, 2], "e": q[:, 3], "valid": ok}
-
-
-def _profile_np(x, v, profile, center):
-    from .metrics import profile_of
-
-    return profile_of(x, v, profile, center)
 
 
 # ----------------------------------------------------------------------------- the program
@@ -420,11 +413,8 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 def _failure(bits: int) -> str | None:
-    for bit, text in ((NONFINITE, "a non-finite value"),
-                      (NEGATIVE_ENERGY, "a negative internal energy")):
-        if bits & bit:
-            return text
-    return None
+    """The driver's message for the first fatal status bit (:data:`jaxsph.driver.FATAL`)."""
+    return next((text for bit, _, text in driver.FATAL if bits & bit), None)
 
 
 def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None = None,
