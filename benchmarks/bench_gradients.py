@@ -1,17 +1,17 @@
 """Cost of a gradient against the forward run: time and peak memory, by step count.
 
-For each case (flow, particles, steps, checkpoint layout, h-solve adjoint) a fresh process
-runs the loss forward and ``jax.value_and_grad`` of it with respect to (alpha, beta), each
-compiled first and then timed (median of ``--repeats``), and reports the wall times, their
-ratio and the peak RSS after each (the process's high-water mark, so the second includes the
-first). Flows: ``sod`` (1-D, ``--sod-n`` particles in the tube, fixed dt 2e-4) and ``lattice``
-(the ``uniform`` scene in 2-D, ``--lattice-n``^2 particles, with its seeded velocity noise
-0.05, fixed dt 1e-3). Layouts: ``chunks`` (``checkpoint_every`` = about sqrt(steps)),
-``nested`` (chunks of about steps^(2/3), inside them chunks of about steps^(1/3), each step
-checkpointed) and ``none``. Adjoints of the h solve: ``implicit`` (the engine's) and
-``unrolled`` (the Newton steps differentiated). The loss is the mean square density at the
-end plus the kinetic energy. Prints a table and writes ``results/gradients.json``
-(``--name``). Usage::
+For each case (flow, particles, steps, checkpoint layout, h-solve adjoint) a fresh process runs
+the loss forward and ``jax.value_and_grad`` of it with respect to (alpha, beta), each compiled
+first and then timed (median of ``--repeats``), and reports the wall times, their ratio and the
+peak RSS after each (the process's high-water mark, so the second includes the first;
+``--repeats 0``: one call each, for long cases whose memory is the question, its time including
+the compile). Flows: ``sod`` (1-D, ``--sod-n`` particles in the tube, fixed dt 2e-4) and
+``lattice`` (the ``uniform`` scene in 2-D, ``--lattice-n``^2 particles, with its seeded
+velocity noise 0.05, fixed dt 1e-3). Layouts: ``chunks`` (``checkpoint_every`` = about
+sqrt(steps)), ``nested`` (chunks of about steps^(2/3), inside them chunks of about steps^(1/3),
+each step checkpointed) and ``none``. Adjoints of the h solve: ``implicit`` (the engine's) and
+``unrolled`` (the Newton steps differentiated). The loss is the mean square density at the end
+plus the kinetic energy. Prints a table and writes ``results/gradients.json`` (``--name``). Usage::
 
     python benchmarks/bench_gradients.py [--steps 100 1000] [--flows sod lattice]
         [--layouts chunks nested] [--adjoints implicit unrolled]
@@ -73,6 +73,8 @@ def case(args) -> dict:
         t0 = time.perf_counter()
         jax.block_until_ready(fn(x))
         compile_s = time.perf_counter() - t0
+        if args.repeats == 0:  # the first call alone: its wall includes the compile
+            return compile_s, compile_s
         walls = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()

@@ -6,12 +6,16 @@ Two flows, each run for ``--steps`` fixed steps and differentiated with respect 
 - ``sod``: Sod's tube (``--sod-n`` particles in the tube, mirrored periodic box, dt 2e-4):
   a shock problem, whose waves keep crossing the periodic box;
 - ``sound``: the 1-D sound wave with the Monaghan viscosity switched on and amplitude 1e-2
-  (64 particles per wavelength, dt 2e-3): a smooth one.
+  (64 particles per wavelength, dt 2e-3): a smooth one;
+- ``kh``: the 2-D Kelvin-Helmholtz layers (``--kh-n`` per side, dt 2e-3): a flow whose
+  instability amplifies perturbations (run it on request: ``--flows kh``).
 
 The loss is ``L = mean_a (rho_a / rho_mean)^2 + KE / KE_scale`` at the end (density from the
 last force evaluation). Reported: L, dL/dalpha and the same derivative for the loss taken
 over the whole trajectory (the mean of L at ``--windows`` evenly spaced times: the remedy
-of a loss over several times) and for a truncated horizon (the gradient through the last
+of a loss over several times), the end loss's derivative by central differences (two
+forward runs, alpha +- 1e-4) and its relative difference from the reverse pass's, and the
+derivative for a truncated horizon (the gradient through the last
 ``--horizon`` steps only: the state before them is held fixed). Prints a table and writes
 ``results/grad_horizon.json``. Usage::
 
@@ -37,6 +41,8 @@ jax.config.update("jax_enable_x64", True)
 def flow(name: str, args):
     if name == "sod":
         return jaxsph.make_scene("sod", n=args.sod_n), 2e-4
+    if name == "kh":
+        return jaxsph.make_scene("kelvin_helmholtz", n=args.kh_n), 2e-3
     return jaxsph.make_scene("sound_wave", amplitude=1e-2, viscosity="monaghan"), 2e-3
 
 
@@ -95,6 +101,13 @@ def measure(name: str, steps: int, args) -> dict:
         value, grad = jax.jit(jax.value_and_grad(fn))(a)
         out[f"L_{key}"] = float(value)
         out[f"dL_dalpha_{key}"] = float(grad)
+    # The derivative of the end loss by central differences (two forward runs): where the
+    # reverse pass's figure matches it, the growth (or not) is the flow's, not round-off's.
+    eps = 1e-4
+    end_value = jax.jit(end_loss)
+    out["dL_dalpha_fd"] = float((end_value(a + eps) - end_value(a - eps)) / (2 * eps))
+    out["fd_rel_diff"] = abs(out["dL_dalpha_end"] - out["dL_dalpha_fd"]) / max(
+        abs(out["dL_dalpha_fd"]), 1e-300)
     out["wall_s"] = time.perf_counter() - t0
     return out
 
@@ -102,8 +115,10 @@ def measure(name: str, steps: int, args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, nargs="+", default=[100, 300, 1000, 3000, 10000])
-    ap.add_argument("--flows", nargs="+", default=["sod", "sound"], choices=["sod", "sound"])
+    ap.add_argument("--flows", nargs="+", default=["sod", "sound"], choices=["sod", "sound", "kh"])
     ap.add_argument("--sod-n", type=int, default=100)
+    ap.add_argument("--kh-n", type=int, default=32)
+    ap.add_argument("--name", default="grad_horizon", help="the results file's name")
     ap.add_argument("--windows", type=int, default=10)
     ap.add_argument("--horizon", type=int, default=100)
     args = ap.parse_args()
@@ -114,10 +129,11 @@ def main() -> None:
             print(rows[-1], flush=True)
     print(table(rows, [("flow", "flow", ""), ("steps", "steps", ""), ("t", "t", ".3g"),
                        ("L_end", "L", ".5f"), ("dL_dalpha_end", "dL/dalpha", ".3e"),
+                       ("fd_rel_diff", "vs FD", ".1e"),
                        ("dL_dalpha_windows", "windows: dL/dalpha", ".3e"),
                        ("dL_dalpha_truncated", "truncated: dL/dalpha", ".3e"),
                        ("wall_s", "wall s", ".1f")]))
-    path = write_json("grad_horizon", {"machine": machine(), "args": vars(args), "rows": rows})
+    path = write_json(args.name, {"machine": machine(), "args": vars(args), "rows": rows})
     print(f"wrote {path}")
 
 

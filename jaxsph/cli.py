@@ -169,23 +169,37 @@ def cmd_tune(args) -> int:
     from . import tuning
 
     overrides = _parse_set(args.set or [])
+    guess = {}
+    for key, value in _parse_set(args.guess or []).items():
+        try:
+            guess[key] = float(value)
+        except ValueError:
+            raise ValueError(f"--guess {key} must be a number, got {value!r}") from None
     out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}-tune")
     res = tuning.tune(args.scene, fit=args.fit, target=args.target, loss=args.loss,
                     times=args.times, optimizer=args.optimizer, learning_rate=args.lr,
                     iterations=args.iterations, tol=args.tol, n=args.n, t_end=args.t_end,
                     fixed_dt=args.fixed_dt, checkpoint_every=args.checkpoint_every,
-                    precision=args.precision, out=out, progress=not args.quiet, **overrides)
+                    horizon=args.horizon,
+                    precision=args.precision, out=out, progress=not args.quiet, guess=guess,
+                    **overrides)
     s = res.summary
     fit = s["fit"]
+    first = s["iterations"][0]["params"]
     print(f"\n{s['scene']}: {s['loss']} against {s['target']}; {s['optimizer']}, "
           f"{len(s['iterations'])} iterations ({s['stopped']}), {s['steps_per_run']} steps "
           f"of {s['fixed_dt']:.4g} per run, {s['wall_s']:.1f} s")
-    print("  start: " + ", ".join(f"{k} {s['before']['params'][k]:.5g}" for k in fit)
+    print("  start: " + ", ".join(f"{k} {first[k]:.5g}" for k in fit)
           + f"   loss {s['iterations'][0]['loss']:.4e}")
-    print("  tuned: " + ", ".join(f"{k} {s['tuned'][k]:.5g}" for k in fit)
+    print("  tuned: " + ", ".join(f"{k} {res.values[k]:.5g}" for k in fit)
           + f"   loss {s['best_loss']:.4e} (iteration {s['best_iteration']})")
+    for k, q in s.get("initial", {}).items():
+        err = q.get("relative_error")
+        print(f"  {k}: recovered {q['recovered']:.6g} from {q['start']:.6g}"
+              + (f"; the scene's value {q['scene_value']:.6g} ({err:+.2%})"
+                 if err is not None else ""))
     b, a = s["before"]["l1"], s["after"]["l1"]
-    if b and a:
+    if b and a and "initial" not in s:
         print("checked runs (jaxsph run), L1 against the exact solution:")
         for k in ("rho", "v", "P", "e"):
             print(f"  {k:<4} {_fmt(b[k])} -> {_fmt(a[k])} ({a[k] / b[k] - 1:+.1%})")
@@ -308,10 +322,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a scene parameter or option for every member (repeatable)")
     d.add_argument("--precision", choices=("f32", "f64"), default="f64")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
-    t = sub.add_parser("tune", help="fit alpha, beta (or gamma) to a target by gradient")
+    t = sub.add_parser("tune", help="fit alpha, beta (or gamma), or an initial quantity "
+                       "(Sod's p_left, Sedov's energy), to a target by gradient")
     t.add_argument("scene", help="scene name (see 'jaxsph scenes')")
     t.add_argument("--fit", default="alpha,beta",
-                   help="the parameters to fit, comma-separated (alpha, beta, gamma)")
+                   help="the parameters to fit, comma-separated (alpha, beta, gamma, or the "
+                   "scene's initial quantities: sod p_left, p_right; sedov energy)")
+    t.add_argument("--guess", action="append", metavar="KEY=VALUE",
+                   help="the starting value of a fitted quantity (default: the scene's; "
+                   "the target keeps the scene's own)")
     t.add_argument("--target", default=None, metavar="FILE",
                    help="a final.h5 of a finer run (default: the scene's exact solution)")
     t.add_argument("--loss", default="l1:rho",
@@ -329,6 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "step of the checked run at the starting values)")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help="steps per checkpointed chunk (default about sqrt(steps))")
+    t.add_argument("--horizon", type=int, default=None, metavar="STEPS",
+                   help="differentiate through the last STEPS steps before each loss time "
+                   "only (a truncated gradient, for long runs; default: the whole run)")
     _scene_options(t, "a scene parameter or option (alpha, beta: the starting values)",
                    "SCENE-tune")
     t.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -25,8 +25,14 @@ fit: Adam by default, L-BFGS (``optax.lbfgs``, with its zoom line search) on req
 and beta are kept >= 0 by fitting ``u`` with ``alpha = softplus(u)`` (gamma: ``1 +
 softplus(u)``), so the learning rate is in ``u``.
 
+Inverse problems: ``fit`` may also name an initial quantity of the scene (``Scene.initial``:
+Sod's ``p_left`` and ``p_right``, Sedov's blast ``energy``), started from ``guess``; the
+target keeps the scene's own value, so against the exact reference the scene's value is the
+truth that the fit should recover (``tune.json``'s ``initial`` section reports the recovered
+value and its relative error).
+
 Pure pieces, for composing one's own loss: :func:`norm_loss`, :func:`field_loss`,
-:func:`observed_fields`, :func:`make_loss`.
+:func:`observed_fields`, :func:`initial_state`, :func:`make_loss`.
 """
 
 from __future__ import annotations
@@ -316,11 +322,28 @@ def _softplus_inverse(y: float) -> float:
 
 def to_params(u: dict, base: Params) -> Params:
     """Params from the unconstrained ``u`` (``alpha = softplus(u)``, ``gamma = 1 +
-    softplus(u)``); keys not in ``u`` keep ``base``'s values."""
+    softplus(u)``); parameters not in ``u`` keep ``base``'s values (other keys of ``u``,
+    the initial quantities, are ignored here)."""
     vals = {k: getattr(base, k) for k in PARAMETERS}
     for k, x in u.items():
-        vals[k] = (1.0 + jax.nn.softplus(x)) if k == "gamma" else jax.nn.softplus(x)
+        if k in PARAMETERS:
+            vals[k] = (1.0 + jax.nn.softplus(x)) if k == "gamma" else jax.nn.softplus(x)
     return Params(vals["alpha"], vals["beta"], vals["gamma"])
+
+
+def initial_state(u: dict, particles, initial: dict):
+    """The initial state at the unconstrained ``u``'s initial quantities (``value =
+    softplus(u)``, through the scene's ``initial`` maps); ``particles`` where there are
+    none."""
+    for k, x in u.items():
+        if k not in PARAMETERS:
+            particles = initial[k](particles, jax.nn.softplus(x))
+    return particles
+
+
+def unconstrained(value: float, dtype=jnp.float64):
+    """The ``u`` of a positive initial quantity's ``value`` (inverse of softplus)."""
+    return jnp.asarray(_softplus_inverse(value), dtype)
 
 
 def from_params(params: Params, fit: tuple[str, ...]) -> dict:
@@ -343,26 +366,40 @@ def segments(times: tuple[float, ...], dt: float) -> list[tuple[float, int]]:
 
 
 def make_loss(scene: Scene, particles, search, nbrs, base: Params, spec: LossSpec,
-              target: Callable, dt: float, checkpoint_every: int | None = None) -> Callable:
+              target: Callable, dt: float, checkpoint_every: int | None = None,
+              horizon: int | None = None) -> Callable:
     """``loss(u) -> (value, aux)``: the run from ``particles`` at ``to_params(u, base)``
     with a fixed step of at most ``dt``, and :func:`field_loss` against ``target`` at each
-    of ``spec.times`` (their mean). ``aux`` holds the per-time losses, the final state and
-    list, and the observation's overflow bits. Pure: jit it, differentiate it."""
+    of ``spec.times`` (their mean). Keys of ``u`` that are initial quantities of the scene
+    (``scene.initial``: Sod's ``p_left``, Sedov's ``energy``, ...) set the initial state
+    (:func:`initial_state`). ``horizon`` truncates the gradient: the state ``horizon`` steps
+    before each loss time is held fixed (``stop_gradient``), so each time's term is
+    differentiated through its last ``horizon`` steps (more where the times are closer than
+    that), for long runs whose gradient grows; the value is unchanged. ``aux`` holds the
+    per-time losses, the final state and list, and the observation's overflow bits. Pure:
+    jit it, differentiate it."""
     physics = scene.physics
     plan = segments(spec.times, dt)
     region = scene.region
 
     def loss(u):
         params = to_params(u, base)
-        state = bootstrap(particles, nbrs, params, physics, search)
+        start = initial_state(u, particles, scene.initial)
+        state = bootstrap(start, nbrs, params, physics, search)
         nb = nbrs
         prev = 0.0
         per_time, bits = [], jnp.zeros((), jnp.int32)
         for t_k, n_k in plan:
             step = make_step(physics, search, (t_k - prev) / n_k)
             ck = checkpoint_every or max(1, round(math.sqrt(n_k)))
-            state, nb = _scan_steps(step, state, nb, params,
-                                    jnp.asarray(t_k, particles.position.dtype), n_k, ck, None)
+            t_stop = jnp.asarray(t_k, particles.position.dtype)
+            if horizon is not None and n_k > horizon:
+                state, nb = _scan_steps(step, state, nb, params, t_stop, n_k - horizon, ck,
+                                        None)
+                state = jax.lax.stop_gradient(state)
+                state, nb = _scan_steps(step, state, nb, params, t_stop, horizon, ck, None)
+            else:
+                state, nb = _scan_steps(step, state, nb, params, t_stop, n_k, ck, None)
             fields, b = observed_fields(state, nb, params, physics, search, scene)
             bits = bits | b
             theirs = target(fields["x"], t_k)
@@ -393,6 +430,7 @@ class TuneResult:
             the tuned values; ``after`` wrote ``summary.json``, ``final.h5`` and
             ``profiles.png`` to ``out``.
         summary: the contents of ``tune.json``.
+        values: the fitted values by name (parameters and initial quantities).
     """
 
     params: Params
@@ -400,6 +438,7 @@ class TuneResult:
     before: Any
     after: Any
     summary: dict = field(default_factory=dict)
+    values: dict = field(default_factory=dict)
 
 
 def _values(params: Params) -> dict:
@@ -423,12 +462,20 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
          n: int | None = None, t_end: float | None = None, fixed_dt: float | None = None,
          checkpoint_every: int | None = None, precision: str = "f64",
          out: str | Path | None = None, progress: bool = False,
+         guess: dict | None = None, horizon: int | None = None,
          **overrides: Any) -> TuneResult:
-    """Fit ``fit`` (a subset of alpha, beta, gamma) of a scene to a target by gradient.
+    """Fit ``fit`` (a subset of alpha, beta, gamma and the scene's initial quantities) of a
+    scene to a target by gradient.
 
     Args:
         scene: a registered scene name.
-        fit: the parameters to fit (a sequence or a comma string).
+        fit: the parameters to fit (a sequence or a comma string): alpha, beta, gamma, and
+            the scene's initial quantities (``Scene.initial``: Sod's ``p_left`` and
+            ``p_right``, Sedov's ``energy``), which makes it an inverse problem.
+        guess: starting values of fitted alpha, beta or initial quantities (default: the
+            scene's). The scene itself, and so its exact reference, keeps its own values:
+            ``tune("sod", fit="p_left", guess={"p_left": 0.4}, loss="l2:rho")`` recovers
+            Sod's left pressure from the exact final density.
         target: None for the scene's exact reference, or the path of a ``final.h5`` of a
             finer run of the same scene (same dimension and box).
         loss: ``"NORM:FIELD[=W],..."``, NORM ``l1``/``l2``, FIELD ``rho``/``v``/``P``/``e``.
@@ -440,6 +487,8 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
         fixed_dt: the tuning run's step (default: 0.8 of the shortest mean step over the
             chunks of the checked run at the starting values).
         checkpoint_every: steps per checkpointed chunk (default about sqrt(steps)).
+        horizon: truncate the gradient to the last ``horizon`` steps before each loss time
+            (:func:`make_loss`); default: through the whole run.
         out: directory for ``tune.json``, ``tune.png`` and the tuned run's
             ``summary.json``, ``final.h5`` and ``profiles.png``.
         **overrides: scene parameters and options, as for :func:`jaxsph.run` (``alpha``
@@ -458,10 +507,6 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
     fit = tuple(fit)
     if not fit:
         raise ValueError("fit names no parameter; choose from " + ", ".join(PARAMETERS))
-    for k in fit:
-        if k not in PARAMETERS:
-            raise ValueError(f"unknown parameter {k!r} to fit; choose from "
-                             + ", ".join(PARAMETERS))
     if len(set(fit)) != len(fit):
         raise ValueError("fit names a parameter twice")
     if optimizer not in OPTIMIZERS:
@@ -473,17 +518,35 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
     if not (np.isfinite(tol) and tol >= 0):
         raise ValueError(f"tol must be >= 0, got {tol}")
     _levels(checkpoint_every)  # chunk lengths >= 1, outermost first
+    if horizon is not None and (int(horizon) != horizon or horizon < 1):
+        raise ValueError(f"horizon must be an integer >= 1 steps, got {horizon}")
     if fixed_dt is not None and not (np.isfinite(fixed_dt) and fixed_dt > 0):
         raise ValueError(f"fixed_dt must be > 0, got {fixed_dt}")
     if precision not in ("f64", "f32"):
         raise ValueError(f"precision must be 'f64' or 'f32', got {precision!r}")
-    overrides = dict(overrides)
+    guess = dict(guess or {})
+    for k, v in guess.items():
+        if k not in fit:
+            raise ValueError(f"guess gives {k!r}, which fit does not name")
+        if k == "gamma":
+            raise ValueError("guess cannot set gamma (the scene's energies are built with "
+                             "its gamma): set the scene's gamma instead")
+        if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+            raise ValueError(f"guess {k} must be a number > 0, got {v!r}")
+    overrides = dict(overrides) | {k: v for k, v in guess.items() if k in PARAMETERS}
     run_kw, scene_kw = api._split_options(overrides)
     if n is not None:
         scene_kw["n"] = n
     if t_end is not None:
         scene_kw["t_end"] = t_end
     sc = make_scene(scene, **scene_kw)
+    known = PARAMETERS + tuple(sc.initial)
+    for k in fit:
+        if k not in known:
+            raise ValueError(f"unknown parameter {k!r} to fit; choose from "
+                             + ", ".join(known))
+    initial_fit = tuple(k for k in fit if k not in PARAMETERS)
+    start = {k: float(guess.get(k, sc.values[k])) for k in initial_fit}
     physics = replace(sc.physics, precision=precision)
     sc = replace(sc, physics=physics)
     spec = parse_loss(loss, times, float(sc.t_end))
@@ -498,11 +561,14 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
         out_dir.mkdir(parents=True, exist_ok=True)
 
     # The checked run at the starting values: the figures before, and the step.
-    before = api.run(scene, precision=precision, **scene_kw, **run_kw)
+    before = api.run(scene, precision=precision, **(scene_kw | start), **run_kw)
     dt = fixed_dt if fixed_dt is not None else 0.8 * _shortest_mean_step(before.frames)
     base = sc.params.astype(physics.dtype)
-    particles, search, nbrs = driver.prepare(sc.particles, base, physics, settings)
-    u = from_params(base, fit)
+    u = from_params(base, tuple(k for k in fit if k in PARAMETERS))
+    u |= {k: unconstrained(v, physics.dtype) for k, v in start.items()}
+    template = initial_state(u, sc.particles.astype(physics.dtype), sc.initial)
+    particles, search, nbrs = driver.prepare(template, base, physics, settings)
+    u = {k: u[k] for k in fit}
 
     history: list[dict] = []
     summary = {"scene": scene, "parameters": sc.values, "fit": list(fit),
@@ -512,9 +578,11 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
                "target": tgt.label, "optimizer": optimizer, "learning_rate": learning_rate,
                "iterations_budget": int(iterations), "tol": tol, "precision": precision,
                "fixed_dt": dt, "steps_per_run": sum(k for _, k in segments(spec.times, dt)),
-               "checkpoint_every": checkpoint_every,
+               "checkpoint_every": checkpoint_every, "horizon": horizon,
                "before": {"params": _values(base), "l1": before.summary.get("l1")},
                "iterations": history}
+    if initial_fit:
+        summary["before"]["initial"] = dict(start)
 
     def save():
         if out_dir is not None:
@@ -525,7 +593,8 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
     def compile_loss(search, nbrs):
         """The jitted ``value_and_grad``, the value alone, and the L-BFGS update (whose
         line search calls the value) for one list."""
-        fn = make_loss(sc, particles, search, nbrs, base, spec, tgt, dt, checkpoint_every)
+        fn = make_loss(sc, particles, search, nbrs, base, spec, tgt, dt, checkpoint_every,
+                       horizon)
         value = jax.jit(lambda x: fn(x)[0])
 
         def lbfgs_update(grad, opt_state, u, val):
@@ -580,20 +649,21 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
                 where = "; the iterations so far are in tune.json" if out_dir else ""
                 hint = (f" (the fixed step {dt:.4g} may be too long for these values: give a "
                         f"shorter fixed_dt)" if cause else "")
-                raise TuneError(f"the tuning run at {_fmt_params(params_now, fit)} (iteration "
+                raise TuneError(f"the tuning run at {_fmt_params(params_now, u, fit)} (iteration "
                                 f"{it}) failed: {cause or 'a non-finite loss'}{hint}{where}",
                                 history)
             gnorm = float(jnp.sqrt(sum(jnp.sum(g * g) for g in grad.values())))
             history.append({"iteration": it, "loss": val,
                             "loss_per_time": [float(x) for x in aux["per_time"]],
-                            "params": _values(params_now), "grad_norm": gnorm,
+                            "params": _values(params_now) | _initial_values(u),
+                            "grad_norm": gnorm,
                             "wall_s": _time.perf_counter() - t_it})
             if val < best[0]:
                 best = (val, u)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{val:.4g}", **{k: f"{float(getattr(params_now, k)):.4g}"
-                                                       for k in fit})
+                now = history[-1]["params"]
+                bar.set_postfix(loss=f"{val:.4g}", **{k: f"{now[k]:.4g}" for k in fit})
             save()
             if len(history) > 1:
                 prev = history[-2]["loss"]
@@ -614,16 +684,26 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
             bar.close()
 
     tuned = to_params(best[1], base)
-    values = {k: float(getattr(tuned, k)) for k in fit}
+    values = (_values(tuned) | _initial_values(best[1]))
+    values = {k: values[k] for k in fit}
     after = _checked_run(scene, scene_kw, run_kw, values, precision, out_dir)
     summary.update({"stopped": stopped, "best_iteration": int(np.argmin(
         [h["loss"] for h in history])), "best_loss": best[0], "tuned": _values(tuned),
         "after": {"params": _values(tuned), "l1": after.summary.get("l1")},
         "wall_s": _time.perf_counter() - t0})
+    if initial_fit:
+        found = _initial_values(best[1])
+        summary["after"]["initial"] = found
+        summary["initial"] = {
+            k: {"start": start[k], "recovered": found[k], "scene_value": float(sc.values[k]),
+                # with the scene's exact reference as the target, the scene's value is the
+                # truth; a snapshot target's truth is whatever run made it
+                **({"relative_error": found[k] / float(sc.values[k]) - 1.0}
+                   if target is None else {})} for k in initial_fit}
     if out_dir is not None:
         save()
         plot_tuning(out_dir / "tune.png", summary)
-    return TuneResult(tuned, history, before, after, summary)
+    return TuneResult(tuned, history, before, after, summary, values)
 
 
 def _shortest_mean_step(frames: list[dict]) -> float:
@@ -648,8 +728,14 @@ def _checked_run(scene, scene_kw, run_kw, values, precision, out_dir):
     return api.run(replace(sc, params=params), precision=precision, out=out_dir, **run_kw)
 
 
-def _fmt_params(params: Params, fit) -> str:
-    return ", ".join(f"{k} = {float(getattr(params, k)):.6g}" for k in fit)
+def _initial_values(u: dict) -> dict:
+    """The initial quantities of ``u`` (softplus of the unconstrained values)."""
+    return {k: float(jax.nn.softplus(x)) for k, x in u.items() if k not in PARAMETERS}
+
+
+def _fmt_params(params: Params, u: dict, fit) -> str:
+    vals = _values(params) | _initial_values(u)
+    return ", ".join(f"{k} = {vals[k]:.6g}" for k in fit)
 
 
 def plot_tuning(path: str | Path, summary: dict) -> Path:

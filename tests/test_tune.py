@@ -71,10 +71,13 @@ def test_loss_is_the_run_metric_at_the_same_step():
 
 
 def _fd_check(steps, n=40, t_end=0.1, rtol=1e-6):
+    """alpha, beta, gamma and an initial-state component (the left pressure, which sets
+    the left particles' internal energy)."""
     sc, spec, particles, search, nbrs = _setup(n, t_end, "l2:rho=1,v=1,P=1")
     fn = tuning.make_loss(sc, particles, search, nbrs, sc.params, spec,
                           tuning.ExactTarget(sc, spec.times), t_end / steps)
     u0 = tuning.from_params(sc.params, ("alpha", "beta", "gamma"))
+    u0["p_left"] = tuning.unconstrained(0.9)
     grad = jax.jit(jax.grad(lambda u: fn(u)[0]))(u0)
     value = jax.jit(lambda u: fn(u)[0])
     for k in u0:
@@ -87,8 +90,8 @@ def _fd_check(steps, n=40, t_end=0.1, rtol=1e-6):
 
 
 def test_tuning_gradient_matches_finite_differences():
-    """d(loss)/d(alpha, beta, gamma) against central differences (float64, 300 fixed steps of
-    Sod through the shock's formation, the target's slope included)."""
+    """d(loss)/d(alpha, beta, gamma, p_left) against central differences (float64, 300
+    fixed steps of Sod through the shock's formation, the target's slope included)."""
     _fd_check(300, rtol=2e-6)
 
 
@@ -164,7 +167,11 @@ def test_tune_errors_come_before_anything_compiles(tmp_path, monkeypatch):
              (dict(optimizer="sgd"), "optimizer must be one of"),
              (dict(loss="l1:mass"), "loss field"),
              (dict(times="0.5"), "outside"),
-             (dict(target=tmp_path / "none.h5"), "does not exist")]
+             (dict(target=tmp_path / "none.h5"), "does not exist"),
+             (dict(fit="p_middle"), "choose from alpha, beta, gamma, p_left, p_right"),
+             (dict(fit="alpha", guess={"p_left": 0.5}), "fit does not name"),
+             (dict(fit="p_left", guess={"p_left": -1.0}), "> 0"),
+             (dict(fit="gamma", guess={"gamma": 1.5}), "cannot set gamma")]
     for kw, words in cases:
         with pytest.raises(ValueError, match=words):
             tuning.tune("sod", n=20, **kw)
@@ -192,3 +199,86 @@ def test_tune_cli_error_is_one_line():
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "unknown parameter 'zeta'" in lines[0]
+    for extra, words in ((["--fit", "p_left", "--guess", "p_left=much"], "must be a number"),
+                         (["--fit", "p_left", "--horizon", "0"], "horizon must be")):
+        proc = subprocess.run([sys.executable, "-m", "jaxsph.cli", "tune", "sod", *extra,
+                               "--quiet"], capture_output=True, text=True, timeout=120)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and words in lines[0], proc.stderr
+
+
+def test_initial_quantities_of_the_scenes_rebuild_their_states():
+    """Scene.initial maps give the state the builder makes at another value."""
+    for name, key, kw in (("sod", "p_left", {"n": 60}), ("sod", "p_right", {"n": 60}),
+                          ("sedov", "energy", {"n": 16})):
+        sc = make_scene(name, **kw)
+        other = make_scene(name, **kw, **{key: 0.37})
+        moved = sc.initial[key](sc.particles, jnp.asarray(0.37))
+        np.testing.assert_allclose(np.asarray(moved.internal_energy),
+                                   np.asarray(other.particles.internal_energy), rtol=1e-14)
+    assert "p_left" not in make_scene("sod", n=60, p_left=0.0).initial  # cold: nothing to fit
+
+
+def test_inverse_problem_recovers_the_left_pressure_of_its_own_run():
+    """The initial left pressure recovered by gradient from the final density of a run at
+    the true value (the same particles and step, so the minimum is the truth), from 0.5:
+    secant iterations on d(mean square)/du, the derivative through the whole run."""
+    sc, spec, particles, search, nbrs = _setup(60, 0.05, "l2:rho")
+    dt = 0.05 / 80
+    probe = tuning.make_loss(sc, particles, search, nbrs, sc.params, spec,
+                             tuning.ExactTarget(sc, spec.times), dt)
+    aux = jax.jit(probe)({"p_left": tuning.unconstrained(1.0)})[1]
+    fields, _ = jax.jit(lambda state, nb: tuning.observed_fields(
+        state, nb, sc.params, sc.physics, search, sc))(aux["state"], aux["nbrs"])
+    observed = {"rho": fields["rho"], "valid": jnp.ones(fields["rho"].shape, bool)}
+    fn = tuning.make_loss(sc, particles, search, nbrs, sc.params, spec,
+                          lambda x, t: observed, dt)
+    vg = jax.jit(jax.value_and_grad(lambda x: fn({"p_left": x})[0] ** 2))
+    x0, x1 = float(tuning.unconstrained(0.5)), float(tuning.unconstrained(0.6))
+    first, g0 = vg(x0)
+    for _ in range(20):
+        value, g1 = vg(x1)
+        x0, x1, g0 = x1, x1 - float(g1) * (x1 - x0) / (float(g1) - float(g0)), g1
+        if abs(x1 - x0) < 1e-12:
+            break
+    p = float(jax.nn.softplus(x1))
+    assert float(first) > 1e-4
+    assert abs(p - 1.0) < 1e-6, p
+
+
+@pytest.mark.slow
+def test_tune_fits_an_initial_quantity(tmp_path):
+    """jaxsph.tune with fit="p_left" against the exact solution: the loss falls, the
+    recovered value and its error are in tune.json, and the checked run used it."""
+    res = jaxsph.tune("sod", fit="p_left", guess={"p_left": 0.5}, loss="l2:rho",
+                      optimizer="lbfgs", iterations=10, n=100, t_end=0.1, out=tmp_path)
+    s = json.loads((tmp_path / "tune.json").read_text())
+    q = s["initial"]["p_left"]
+    assert q["start"] == 0.5 and q["scene_value"] == 1.0
+    assert q["recovered"] == pytest.approx(res.values["p_left"], rel=1e-12)
+    assert q["relative_error"] == pytest.approx(q["recovered"] - 1.0, rel=1e-12)
+    # the smeared SPH profile biases it (-8% at n = 100; benchmarks/inverse.py: by n)
+    assert abs(q["relative_error"]) < 0.12
+    assert s["best_loss"] < 0.5 * s["iterations"][0]["loss"]
+    assert s["iterations"][0]["params"]["p_left"] == pytest.approx(0.5, rel=1e-12)
+    done = json.loads((tmp_path / "summary.json").read_text())
+    assert done["parameters"]["p_left"] == pytest.approx(q["recovered"], rel=1e-12)
+
+
+def test_truncated_horizon_holds_the_earlier_state_fixed():
+    """horizon: the value is unchanged; no gradient reaches the initial state behind it;
+    a horizon past the run's length changes nothing."""
+    sc, spec, particles, search, nbrs = _setup(40, 0.05, "l2:rho")
+    target = tuning.ExactTarget(sc, spec.times)
+    u = tuning.from_params(sc.params, ("alpha",)) | {"p_left": tuning.unconstrained(0.9)}
+    out = {}
+    for h in (None, 30, 100):
+        fn = tuning.make_loss(sc, particles, search, nbrs, sc.params, spec, target,
+                              0.05 / 100, horizon=h)
+        out[h] = jax.jit(jax.value_and_grad(lambda x, fn=fn: fn(x)[0]))(u)
+    (v, g), (vh, gh), (vl, gl) = out[None], out[30], out[100]
+    assert float(vh) == pytest.approx(float(v), rel=1e-12)
+    assert float(gh["p_left"]) == 0.0 and float(g["p_left"]) != 0.0
+    assert float(gh["alpha"]) != 0.0
+    assert abs(float(gh["alpha"]) - float(g["alpha"])) > 1e-6 * abs(float(g["alpha"]))
+    assert float(vl) == float(v) and float(gl["alpha"]) == float(g["alpha"])

@@ -50,6 +50,10 @@ class Scene:
             physical coordinates), added to the summary; None for none.
         plot_map: also draw a map of the density (2-D and 3-D scenes).
         plot_extra: ``f(ax, frames)`` draws one more panel of the scene's own (or None).
+        initial: the initial quantities that can be fitted (inverse problems):
+            ``{name: f(particles, value) -> particles}``, each the initial state at another
+            value of the scene parameter ``name`` (pure jax, differentiable in ``value``;
+            positions and masses unchanged).
     """
 
     name: str
@@ -68,6 +72,7 @@ class Scene:
     metrics: Callable[[list], dict] | None = None
     plot_map: bool = False
     plot_extra: Callable | None = None
+    initial: dict[str, Callable] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

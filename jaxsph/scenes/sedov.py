@@ -23,6 +23,8 @@ Initial conditions: a lattice (``ic="lattice"``) or a relaxed glass (``ic="glass
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 from ..reference.sedov import sedov_profiles, shock_radius
@@ -95,7 +97,19 @@ def build_sedov(dim: int = 2, n: int = 64, energy: float = 1.0, rho0: float = 1.
     return Scene(name="sedov", particles=state, physics=physics,
                  params=Params.create(gamma=gamma), t_end=t_stop, origin=origin,
                  reference=reference, region=(0.0, 1.2 * R), plot_range=(0.0, 0.5),
-                 values=values, profile="r", center=center, metrics=metrics, plot_map=True)
+                 values=values, profile="r", center=center, metrics=metrics, plot_map=True,
+                 initial={"energy": _energy(e0, e_blast / energy)})
+
+
+def _energy(e0: float, per_unit: np.ndarray):
+    """The blast energy as a fittable quantity: ``e = e0 + energy * (deposit per unit)``."""
+    per_unit = jnp.asarray(per_unit)
+
+    def set_energy(particles, energy):
+        e = e0 + energy * per_unit.astype(particles.internal_energy.dtype)
+        return eqx.tree_at(lambda q: q.internal_energy, particles, e)
+
+    return set_energy
 
 
 SEDOV = register(SceneSpec(

@@ -26,6 +26,7 @@ reported in the scene values (``mass_ratio``).
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -108,10 +109,11 @@ def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: 
     segments = [(-0.5, 0.0, left, nl), (0.0, 0.5, right, nr)]
     if boundary == "mirror":
         segments = [(-0.5, 0.0, left, nl), (0.0, 1.0, right, 2 * nr), (1.0, 1.5, left, nl)]
-    xs, vs, es, ms, hs = [], [], [], [], []
+    xs, vs, es, ms, hs, left_side = [], [], [], [], [], []
     for a, b, st, count in segments:
         if count == 0:
             continue
+        left_side.append(np.full(count, st is left))
         dx = (b - a) / count
         xs.append(a + (np.arange(count) + 0.5) * dx)
         vs.append(np.full(count, st.v))
@@ -128,6 +130,7 @@ def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: 
         smoothing_length=jnp.asarray(np.concatenate(hs)),
     )
     mass = np.concatenate(ms)
+    initial = _pressures(np.concatenate(left_side), left, right, gamma)
     mass_ratio = float(mass.max() / mass.min())
 
     def reference(xp: np.ndarray, t: float) -> dict:
@@ -139,7 +142,25 @@ def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: 
     return Scene(name="sod", particles=particles, physics=physics,
                  params=Params.create(gamma=gamma), t_end=t_end, origin=origin,
                  reference=reference, region=REGION, valid_until=ref.valid_until,
-                 plot_range=(-0.5, 0.5), values=values)
+                 plot_range=(-0.5, 0.5), values=values, initial=initial)
+
+
+def _pressures(is_left: np.ndarray, left: RiemannState, right: RiemannState,
+               gamma: float) -> dict:
+    """The initial pressures as fittable quantities: ``e = p / ((gamma - 1) rho)`` on
+    that side's particles (a side of vacuum or cold gas has none)."""
+    out = {}
+    for name, st, side in (("p_left", left, is_left), ("p_right", right, ~is_left)):
+        if st is VACUUM or st.p == 0:
+            continue
+        mask = jnp.asarray(side)
+
+        def set_pressure(particles, p, mask=mask, rho=st.rho):
+            e = jnp.where(mask, p / ((gamma - 1.0) * rho), particles.internal_energy)
+            return eqx.tree_at(lambda q: q.internal_energy, particles, e)
+
+        out[name] = set_pressure
+    return out
 
 
 SOD = register(SceneSpec(
