@@ -14,8 +14,9 @@ The loss is ``L = mean_a (rho_a / rho_mean)^2 + KE / KE_scale`` at the end (dens
 last force evaluation). Reported: L, dL/dalpha and the same derivative for the loss taken
 over the whole trajectory (the mean of L at ``--windows`` evenly spaced times: the remedy
 of a loss over several times), the end loss's derivative by central differences (two
-forward runs, alpha +- 1e-4) and its relative difference from the reverse pass's, and the
-derivative for a truncated horizon (the gradient through the last
+forward runs, alpha +- 1e-4) and its relative difference from the reverse pass's, the run's
+status bits (0: clean; anything else, a list overflow for instance, marks the row's figures
+as untrustworthy), and the derivative for a truncated horizon (the gradient through the last
 ``--horizon`` steps only: the state before them is held fixed). Prints a table and writes
 ``results/grad_horizon.json``. Usage::
 
@@ -33,7 +34,7 @@ import jax.numpy as jnp
 from _common import machine, table, write_json
 
 import jaxsph
-from jaxsph.integrate import _scan_steps, bootstrap, make_step
+from jaxsph.integrate import _scan_steps, bootstrap, make_step, simulation_status
 
 jax.config.update("jax_enable_x64", True)
 
@@ -97,6 +98,15 @@ def measure(name: str, steps: int, args) -> dict:
     a = jnp.asarray(float(scene.params.alpha))
     out = {"flow": name, "steps": steps, "t": steps * dt}
     t0 = time.perf_counter()
+
+    # The run's own status (neighbour overflow, h past the list, non-finite values, ...):
+    # a row whose run was not clean is marked, its figures not to be trusted.
+    def forward(alpha):
+        params = params_of(alpha)
+        return run(bootstrap(p, nbrs, params, physics, search), nbrs, params, steps)
+
+    s_end, nb_end = jax.jit(forward)(a)
+    out["status"] = int(simulation_status(s_end, nb_end, search, physics))
     for key, fn in (("end", end_loss), ("windows", window_loss), ("truncated", truncated_loss)):
         value, grad = jax.jit(jax.value_and_grad(fn))(a)
         out[f"L_{key}"] = float(value)
@@ -132,7 +142,7 @@ def main() -> None:
                        ("fd_rel_diff", "vs FD", ".1e"),
                        ("dL_dalpha_windows", "windows: dL/dalpha", ".3e"),
                        ("dL_dalpha_truncated", "truncated: dL/dalpha", ".3e"),
-                       ("wall_s", "wall s", ".1f")]))
+                       ("status", "status", ""), ("wall_s", "wall s", ".1f")]))
     path = write_json(args.name, {"machine": machine(), "args": vars(args), "rows": rows})
     print(f"wrote {path}")
 

@@ -10,11 +10,13 @@ starting guess, with the scene's own value as the truth:
   jaxsph run at the true value with twice the particles (``run 2n``, its ``final.h5``
   interpolated with the kernel), as measured data would be.
 - ``sedov``: the blast energy of the 2-D Sedov-Taylor blast (``--sedov-n`` per side) from
-  half the truth, against the exact self-similar density.
+  ``--sedov-guess`` (2: twice the truth; the tuning run's fixed step comes from the run at
+  the guess, so a guess above the truth keeps it stable), against the exact self-similar
+  density.
 
 Reported: the recovered value, its relative error against the truth, the loss at the start
 and at the end, the iterations and the wall time. Prints a table and writes
-``results/inverse.json``. Usage::
+``results/inverse.json`` (``--name``), rewritten after every case. Usage::
 
     python benchmarks/inverse.py [--sod-n 100 200 400 800] [--sedov-n 32]
 """
@@ -57,31 +59,36 @@ def main() -> None:
     ap.add_argument("--run-target-n", type=int, nargs="*", default=[200],
                     help="the Sod sizes that also fit to a run with twice the particles")
     ap.add_argument("--sedov-n", type=int, nargs="*", default=[32])
+    ap.add_argument("--sedov-guess", type=float, default=2.0)
     ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--name", default="inverse", help="results/NAME.json")
     args = ap.parse_args()
     rows = []
+
+    def save(row):
+        rows.append(row)
+        print(row, flush=True)
+        write_json(args.name, {"machine": machine(), "args": vars(args), "rows": rows})
+
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.sod_n:
             for g in args.guesses:
-                rows.append(case("sod", "p_left", g, None, "exact", args.iterations, n=n))
-                print(rows[-1], flush=True)
+                save(case("sod", "p_left", g, None, "exact", args.iterations, n=n))
             if n in args.run_target_n:
                 out = Path(tmp) / f"sod{2 * n}"
                 jaxsph.run("sod", n=2 * n, out=out)
-                rows.append(case("sod", "p_left", args.guesses[0], out / "final.h5",
-                                 f"run {2 * n}", args.iterations, n=n))
-                print(rows[-1], flush=True)
+                save(case("sod", "p_left", args.guesses[0], out / "final.h5",
+                          f"run {2 * n}", args.iterations, n=n))
         for n in args.sedov_n:
-            rows.append(case("sedov", "energy", 0.5, None, "exact", args.iterations, n=n))
-            print(rows[-1], flush=True)
+            save(case("sedov", "energy", args.sedov_guess, None, "exact", args.iterations,
+                      n=n))
     print(table(rows, [("scene", "scene", ""), ("quantity", "fit", ""), ("n", "n", ""),
                        ("target", "target", ""), ("start", "start", ".3g"),
                        ("truth", "truth", ".3g"), ("recovered", "recovered", ".5f"),
                        ("relative_error", "error", "+.2%"), ("loss_start", "loss 0", ".3e"),
                        ("loss_end", "loss", ".3e"), ("iterations", "its", ""),
                        ("wall_s", "wall s", ".0f")]))
-    path = write_json("inverse", {"machine": machine(), "args": vars(args), "rows": rows})
-    print(f"wrote {path}")
+    print(f"wrote results/{args.name}.json")
 
 
 if __name__ == "__main__":

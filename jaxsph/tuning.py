@@ -212,8 +212,17 @@ class ExactTarget:
         self.delta = 1e-6 * float(max(scene.physics.box))
 
     def _host(self, xs, t):
-        out = self.scene.reference(np.asarray(xs, np.float64), t)
-        return np.stack([np.asarray(out[k], np.float64) for k in ("rho", "v", "p", "e")])
+        """The reference at ``xs``; NaN at non-finite positions (a run that blew up at
+        these parameters: the loss is then NaN, which the tuning loop reports), so the
+        callback itself never raises."""
+        xs = np.asarray(xs, np.float64)
+        ok = np.all(np.isfinite(xs), axis=1)
+        vals = np.full((4, xs.shape[0]), np.nan)
+        if ok.any():
+            out = self.scene.reference(xs[ok], t)
+            vals[:, ok] = np.stack([np.asarray(out[k], np.float64)
+                                    for k in ("rho", "v", "p", "e")])
+        return vals
 
     def _slopes(self, xs, t):
         xs = np.asarray(xs, np.float64)

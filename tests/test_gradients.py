@@ -82,6 +82,7 @@ def test_nested_checkpoints_give_the_plain_gradient(sod_small):
         jax.grad(_loss_fn(*sod_small, fixed_dt=2e-4, checkpoint_every=(4, 12))[0])(*args)
 
 
+@pytest.mark.slow
 def test_implicit_h_adjoint_equals_the_unrolled_one(sod_small, monkeypatch):
     """The implicit-function derivative of the h solve against the Newton steps
     differentiated one by one: equal to the solve's convergence (float64)."""

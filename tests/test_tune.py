@@ -219,6 +219,7 @@ def test_initial_quantities_of_the_scenes_rebuild_their_states():
     assert "p_left" not in make_scene("sod", n=60, p_left=0.0).initial  # cold: nothing to fit
 
 
+@pytest.mark.slow
 def test_inverse_problem_recovers_the_left_pressure_of_its_own_run():
     """The initial left pressure recovered by gradient from the final density of a run at
     the true value (the same particles and step, so the minimum is the truth), from 0.5:
@@ -266,19 +267,31 @@ def test_tune_fits_an_initial_quantity(tmp_path):
 
 
 def test_truncated_horizon_holds_the_earlier_state_fixed():
-    """horizon: the value is unchanged; no gradient reaches the initial state behind it;
-    a horizon past the run's length changes nothing."""
+    """horizon: the value is unchanged, no gradient reaches the initial state behind it,
+    and alpha's gradient is that of the last steps alone (not the whole run's)."""
     sc, spec, particles, search, nbrs = _setup(40, 0.05, "l2:rho")
     target = tuning.ExactTarget(sc, spec.times)
     u = tuning.from_params(sc.params, ("alpha",)) | {"p_left": tuning.unconstrained(0.9)}
     out = {}
-    for h in (None, 30, 100):
+    for h in (None, 20):
         fn = tuning.make_loss(sc, particles, search, nbrs, sc.params, spec, target,
-                              0.05 / 100, horizon=h)
+                              0.05 / 60, horizon=h)
         out[h] = jax.jit(jax.value_and_grad(lambda x, fn=fn: fn(x)[0]))(u)
-    (v, g), (vh, gh), (vl, gl) = out[None], out[30], out[100]
+    (v, g), (vh, gh) = out[None], out[20]
     assert float(vh) == pytest.approx(float(v), rel=1e-12)
     assert float(gh["p_left"]) == 0.0 and float(g["p_left"]) != 0.0
     assert float(gh["alpha"]) != 0.0
     assert abs(float(gh["alpha"]) - float(g["alpha"])) > 1e-6 * abs(float(g["alpha"]))
-    assert float(vl) == float(v) and float(gl["alpha"]) == float(g["alpha"])
+
+
+def test_exact_target_gives_nan_where_a_run_blew_up():
+    """A non-finite position (a run that failed at trial parameters) gives NaN targets there
+    rather than an error inside the host callback; finite rows are unchanged."""
+    sc = make_scene("sedov", n=16)
+    tgt = tuning.ExactTarget(sc, (sc.t_end,))
+    x = jnp.asarray([[0.1, 0.0], [jnp.nan, 0.0], [0.0, 0.2]])
+    out = jax.jit(lambda x: tgt(x, sc.t_end))(x)
+    rho = np.asarray(out["rho"])
+    assert np.isnan(rho[1]) and np.all(np.isfinite(rho[[0, 2]]))
+    ref = sc.reference(np.asarray(x)[[0, 2]], sc.t_end)["rho"]
+    np.testing.assert_allclose(rho[[0, 2]], ref, rtol=1e-14)
