@@ -630,18 +630,30 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
                 (val, aux), grad = vg(u)
                 bits = simulation_status(aux["state"], aux["nbrs"], search, sc.physics) | int(
                     aux["observe_bits"])
-                if bits & RECOVER and attempt < 5:  # as the driver does, then run again
+                # a run that failed for good (non-finite values, ...) is not recovered: its
+                # end state would size the list absurdly
+                if (bits & RECOVER and attempt < 5 and _failure(bits) is None
+                        and np.isfinite(float(val))):  # as the driver does, then run again
                     if bits & H_BEYOND_LIST:
                         margin = 1.0 + 2.0 * (margin - 1.0)
                     if bits & H_NOT_CONVERGED:
                         sc = replace(sc, physics=sc.physics.replace(
                             h_iterations=sc.physics.h_iterations + 2))
                     end = aux["state"].particles
-                    search, nbrs = allocate(
-                        sc.physics, particles.position, particles.smoothing_length, settings,
-                        previous=search, grow=int(aux["nbrs"].overflow) | int(
-                            aux["observe_bits"]), margin=margin,
-                        also=((end.position, end.smoothing_length),))
+                    try:
+                        search, nbrs = allocate(
+                            sc.physics, particles.position, particles.smoothing_length,
+                            settings, previous=search, grow=int(aux["nbrs"].overflow) | int(
+                                aux["observe_bits"]), margin=margin,
+                            also=((end.position, end.smoothing_length),))
+                    except ValueError as err:  # the run's end state cannot be listed
+                        summary["stopped"] = "failed"
+                        save()
+                        at = _fmt_params(to_params(u, base), u, fit)
+                        raise TuneError(f"the tuning run at {at} (iteration {it}) failed: "
+                                        f"its neighbour list could "
+                                        f"not be re-allocated ({err}); give a shorter "
+                                        f"fixed_dt", history) from err
                     recoveries.append({"iteration": it, "status": bits,
                                        "capacity": search.capacity, "margin": margin,
                                        "h_iterations": sc.physics.h_iterations})

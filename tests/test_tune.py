@@ -295,3 +295,17 @@ def test_exact_target_gives_nan_where_a_run_blew_up():
     assert np.isnan(rho[1]) and np.all(np.isfinite(rho[[0, 2]]))
     ref = sc.reference(np.asarray(x)[[0, 2]], sc.t_end)["rho"]
     np.testing.assert_allclose(rho[[0, 2]], ref, rtol=1e-14)
+
+
+@pytest.mark.slow
+def test_a_tuning_run_that_blows_up_stops_with_its_cause(tmp_path):
+    """A fixed step far too long: the run fails for good, and tune stops with TuneError
+    naming the parameters, the iteration and the remedy (no attempt to list a blown-up
+    state); tune.json records the stop."""
+    with pytest.raises(tuning.TuneError, match=r"alpha = 1.*iteration 0.*fixed_dt") as err:
+        jaxsph.tune("sod", fit="alpha", n=40, t_end=0.05, fixed_dt=0.02, iterations=3,
+                    out=tmp_path)
+    assert err.value.history == []
+    saved = json.loads((tmp_path / "tune.json").read_text())
+    assert saved["stopped"] == "failed"
+    assert saved["recoveries"] == []  # a failed run is not re-listed and run again
