@@ -360,8 +360,7 @@ def from_params(params: Params, fit: tuple[str, ...]) -> dict:
     out = {}
     for k in fit:
         y = float(getattr(params, k))
-        out[k] = jnp.asarray(_softplus_inverse(y - 1.0 if k == "gamma" else y),
-                             getattr(params, k).dtype)
+        out[k] = unconstrained(y - 1.0 if k == "gamma" else y, getattr(params, k).dtype)
     return out
 
 
@@ -402,13 +401,11 @@ def make_loss(scene: Scene, particles, search, nbrs, base: Params, spec: LossSpe
             step = make_step(physics, search, (t_k - prev) / n_k)
             ck = checkpoint_every or max(1, round(math.sqrt(n_k)))
             t_stop = jnp.asarray(t_k, particles.position.dtype)
-            if horizon is not None and n_k > horizon:
-                state, nb = _scan_steps(step, state, nb, params, t_stop, n_k - horizon, ck,
-                                        None)
+            held = n_k - horizon if horizon is not None and n_k > horizon else 0
+            if held:  # the steps before the horizon: run, then hold fixed
+                state, nb = _scan_steps(step, state, nb, params, t_stop, held, ck, None)
                 state = jax.lax.stop_gradient(state)
-                state, nb = _scan_steps(step, state, nb, params, t_stop, horizon, ck, None)
-            else:
-                state, nb = _scan_steps(step, state, nb, params, t_stop, n_k, ck, None)
+            state, nb = _scan_steps(step, state, nb, params, t_stop, n_k - held, ck, None)
             fields, b = observed_fields(state, nb, params, physics, search, scene)
             bits = bits | b
             theirs = target(fields["x"], t_k)
