@@ -14,7 +14,7 @@ each step checkpointed) and ``none``. Adjoints of the h solve: ``implicit`` (the
 plus the kinetic energy. Prints a table and writes ``results/gradients.json`` (``--name``). Usage::
 
     python benchmarks/bench_gradients.py [--steps 100 1000] [--flows sod lattice]
-        [--layouts chunks nested] [--adjoints implicit unrolled]
+        [--layouts chunks nested] [--adjoints implicit unrolled] [--modes reverse forward]
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ def case(args) -> dict:
     jax.config.update("jax_enable_x64", True)
     import jaxsph
     import jaxsph.physics.density as density
+    from jaxsph.tuning import forward_value_and_grad
 
     density.IMPLICIT = args.adjoint == "implicit"
     if args.flow == "sod":
@@ -57,17 +58,17 @@ def case(args) -> dict:
         scene = jaxsph.make_scene("uniform", dim=2, n=args.n, velocity_noise=0.05)
         dt = 1e-3
     p, search, nbrs = jaxsph.prepare(scene.particles, scene.params, scene.physics)
-    ck = layout(args.layout, args.steps)
+    ck = layout(args.layout, args.steps) if args.mode == "reverse" else None
 
-    def loss(ab):
-        params = jaxsph.Params(ab[0], ab[1], scene.params.gamma)
+    def loss(u):
+        params = jaxsph.Params(u["alpha"], u["beta"], scene.params.gamma)
         final, _ = jaxsph.simulate(p, params, scene.physics, search, nbrs, args.steps,
                                    fixed_dt=dt, checkpoint_every=ck)
         q = final.particles
         return (jnp.mean(final.derivs.density ** 2)
                 + 0.5 * jnp.sum(q.mass[:, None] * q.velocity ** 2))
 
-    x = jnp.array([1.0, 2.0])
+    x = {"alpha": jnp.asarray(1.0), "beta": jnp.asarray(2.0)}
 
     def timed(fn):
         t0 = time.perf_counter()
@@ -84,10 +85,12 @@ def case(args) -> dict:
 
     fwd_s, fwd_c = timed(jax.jit(loss))
     rss_fwd = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    grad_s, grad_c = timed(jax.jit(jax.value_and_grad(loss)))
+    grad_of = jax.value_and_grad if args.mode == "reverse" else forward_value_and_grad
+    grad_s, grad_c = timed(jax.jit(grad_of(loss)))
     rss_grad = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     return {"flow": args.flow, "particles": int(p.position.shape[0]), "steps": args.steps,
-            "layout": args.layout, "checkpoint_every": ck, "adjoint": args.adjoint,
+            "mode": args.mode, "layout": args.layout if args.mode == "reverse" else "-",
+            "checkpoint_every": ck, "adjoint": args.adjoint,
             "forward_s": fwd_s, "grad_s": grad_s, "ratio": grad_s / fwd_s,
             "forward_compile_s": fwd_c, "grad_compile_s": grad_c,
             "peak_rss_forward_gb": rss_fwd, "peak_rss_grad_gb": rss_grad}
@@ -101,6 +104,8 @@ def main() -> None:
                     choices=["none", "chunks", "nested"])
     ap.add_argument("--adjoints", nargs="+", default=["implicit", "unrolled"],
                     choices=["implicit", "unrolled"])
+    ap.add_argument("--modes", nargs="+", default=["reverse", "forward"],
+                    choices=["reverse", "forward"])
     ap.add_argument("--sod-n", type=int, default=360)
     ap.add_argument("--lattice-n", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
@@ -110,6 +115,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--layout", help=argparse.SUPPRESS)
     ap.add_argument("--adjoint", help=argparse.SUPPRESS)
+    ap.add_argument("--mode", default="reverse", help=argparse.SUPPRESS)
     ap.add_argument("--one-steps", type=int, dest="steps_one", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.case:
@@ -120,23 +126,27 @@ def main() -> None:
     for flow in args.flows:
         n = args.sod_n if flow == "sod" else args.lattice_n
         for steps in args.steps:
-            for lay in args.layouts:
-                for adj in args.adjoints:
-                    cmd = [sys.executable, __file__, "--case", "--flow", flow, "--n", str(n),
-                           "--one-steps", str(steps), "--layout", lay, "--adjoint", adj,
-                           "--repeats", str(args.repeats)]
-                    proc = subprocess.run(cmd, capture_output=True, text=True)
-                    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
-                    if proc.returncode or not line:
-                        row = {"flow": flow, "steps": steps, "layout": lay, "adjoint": adj,
-                               "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
-                    else:
-                        row = json.loads(line[0][7:])
-                    rows.append(row)
-                    print(row, flush=True)
+            for mode in args.modes:
+                for lay in args.layouts if mode == "reverse" else args.layouts[:1]:
+                    for adj in args.adjoints:
+                        cmd = [sys.executable, __file__, "--case", "--flow", flow, "--n",
+                               str(n), "--one-steps", str(steps), "--layout", lay,
+                               "--adjoint", adj, "--mode", mode,
+                               "--repeats", str(args.repeats)]
+                        proc = subprocess.run(cmd, capture_output=True, text=True)
+                        line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+                        if proc.returncode or not line:
+                            row = {"flow": flow, "steps": steps, "mode": mode, "layout": lay,
+                                   "adjoint": adj,
+                                   "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
+                        else:
+                            row = json.loads(line[0][7:])
+                        rows.append(row)
+                        print(row, flush=True)
     ok = [r for r in rows if "error" not in r]
     print(table(ok, [("flow", "flow", ""), ("particles", "n", ""), ("steps", "steps", ""),
-                     ("layout", "checkpoints", ""), ("adjoint", "h adjoint", ""),
+                     ("mode", "mode", ""), ("layout", "checkpoints", ""),
+                     ("adjoint", "h adjoint", ""),
                      ("forward_s", "forward s", ".2f"), ("grad_s", "value_and_grad s", ".2f"),
                      ("ratio", "ratio", ".2f"), ("peak_rss_forward_gb", "RSS fwd GB", ".2f"),
                      ("peak_rss_grad_gb", "RSS grad GB", ".2f")]))

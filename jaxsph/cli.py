@@ -180,7 +180,7 @@ def cmd_tune(args) -> int:
                     times=args.times, optimizer=args.optimizer, learning_rate=args.lr,
                     iterations=args.iterations, tol=args.tol, n=args.n, t_end=args.t_end,
                     fixed_dt=args.fixed_dt, checkpoint_every=args.checkpoint_every,
-                    horizon=args.horizon,
+                    horizon=args.horizon, mode=args.mode,
                     precision=args.precision, out=out, progress=not args.quiet, guess=guess,
                     **overrides)
     s = res.summary
@@ -188,7 +188,7 @@ def cmd_tune(args) -> int:
     first = s["iterations"][0]["params"]
     print(f"\n{s['scene']}: {s['loss']} against {s['target']}; {s['optimizer']}, "
           f"{len(s['iterations'])} iterations ({s['stopped']}), {s['steps_per_run']} steps "
-          f"of {s['fixed_dt']:.4g} per run, {s['wall_s']:.1f} s")
+          f"of {s['fixed_dt']:.4g} per run, {s['mode']}-mode gradients, {s['wall_s']:.1f} s")
     print("  start: " + ", ".join(f"{k} {first[k]:.5g}" for k in fit)
           + f"   loss {s['iterations'][0]['loss']:.4e}")
     print("  tuned: " + ", ".join(f"{k} {res.values[k]:.5g}" for k in fit)
@@ -351,6 +351,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--horizon", type=int, default=None, metavar="STEPS",
                    help="differentiate through the last STEPS steps before each loss time "
                    "only (a truncated gradient, for long runs; default: the whole run)")
+    t.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto",
+                   help="the gradient's mode: forward (one tangent pass per fitted value; "
+                   "the forward run's memory), reverse (checkpointed), or auto (forward "
+                   "up to 3 values)")
     _scene_options(t, "a scene parameter or option (alpha, beta: the starting values)",
                    "SCENE-tune")
     t.add_argument("--quiet", action="store_true", help="no progress bar")

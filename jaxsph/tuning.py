@@ -19,8 +19,10 @@ kernel).
 
 The differentiable run is :func:`jaxsph.integrate.simulate`'s scan at a fixed step (the
 default: 0.8 of the shortest mean step over the chunks of a checked run at the starting
-values), in checkpointed
-chunks (``checkpoint_every``, default about the square root of the step count). optax drives the
+values). Its gradient is taken in forward mode for up to :data:`FORWARD_UP_TO` fitted values
+(:func:`forward_value_and_grad`: one tangent pass per value, the forward run's memory at any
+length) and in reverse mode for more, through checkpointed chunks (``checkpoint_every``,
+default about the square root of the step count); ``mode`` chooses. optax drives the
 fit: Adam by default, L-BFGS (``optax.lbfgs``, with its zoom line search) on request. alpha
 and beta are kept >= 0 by fitting ``u`` with ``alpha = softplus(u)`` (gamma: ``1 +
 softplus(u)``), so the learning rate is in ``u``.
@@ -364,6 +366,55 @@ def from_params(params: Params, fit: tuple[str, ...]) -> dict:
     return out
 
 
+MODES = ("auto", "forward", "reverse")
+FORWARD_UP_TO = 3  # "auto" differentiates in forward mode up to this many fitted values
+
+
+def forward_value_and_grad(fn: Callable, has_aux: bool = False) -> Callable:
+    """``jax.value_and_grad(fn, has_aux)`` for a loss of a dict of scalars, in forward mode.
+
+    One ``jax.jvp`` per fitted value, batched with ``vmap`` over the unit tangents, so the
+    run is not stored for a reverse pass: memory stays that of the forward run whatever the
+    step count, and the time is the run's plus one tangent pass per value (measured on Sod
+    720 over 1000 steps, 2.2 times the forward run for two values, against 3.7 to 5 for the
+    checkpointed reverse pass; ``benchmarks/bench_gradients.py --modes``). Worth it for a
+    few values (alpha and beta, an initial pressure); for many, reverse mode
+    (``jax.value_and_grad``) costs less. Returns ``fn``'s value (and aux) and the gradient
+    as a dict like ``u``, equal to reverse mode's to round-off.
+    """
+
+    def vg(u: dict):
+        keys = list(u)
+        flat = jnp.stack([jnp.asarray(u[k]) for k in keys])
+
+        def of_flat(x):
+            return fn({k: x[i].astype(jnp.asarray(u[k]).dtype) for i, k in enumerate(keys)})
+
+        def one(t):
+            if has_aux:
+                val, tan, aux = jax.jvp(of_flat, (flat,), (t,), has_aux=True)
+                return val, tan, aux
+            val, tan = jax.jvp(of_flat, (flat,), (t,))
+            return val, tan, None
+
+        basis = jnp.eye(len(keys), dtype=flat.dtype)
+        val, tans, aux = jax.vmap(one, out_axes=(None, 0, None))(basis)
+        grad = {k: tans[i].astype(jnp.asarray(u[k]).dtype) for i, k in enumerate(keys)}
+        return ((val, aux), grad) if has_aux else (val, grad)
+
+    return vg
+
+
+def resolve_mode(mode: str, n_values: int) -> str:
+    """``"forward"`` or ``"reverse"`` for ``mode`` (``"auto"``: forward up to
+    :data:`FORWARD_UP_TO` fitted values)."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode == "auto":
+        return "forward" if n_values <= FORWARD_UP_TO else "reverse"
+    return mode
+
+
 def segments(times: tuple[float, ...], dt: float) -> list[tuple[float, int]]:
     """``[(t_k, steps to t_k from t_{k-1}), ...]`` at a step of at most ``dt``."""
     out, prev = [], 0.0
@@ -468,7 +519,7 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
          n: int | None = None, t_end: float | None = None, fixed_dt: float | None = None,
          checkpoint_every: int | None = None, precision: str = "f64",
          out: str | Path | None = None, progress: bool = False,
-         guess: dict | None = None, horizon: int | None = None,
+         guess: dict | None = None, horizon: int | None = None, mode: str = "auto",
          **overrides: Any) -> TuneResult:
     """Fit ``fit`` (a subset of alpha, beta, gamma and the scene's initial quantities) of a
     scene to a target by gradient.
@@ -495,6 +546,10 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
         checkpoint_every: steps per checkpointed chunk (default about sqrt(steps)).
         horizon: truncate the gradient to the last ``horizon`` steps before each loss time
             (:func:`make_loss`); default: through the whole run.
+        mode: how the gradient is taken: ``"forward"`` (one tangent pass per fitted value,
+            :func:`forward_value_and_grad`; memory of the forward run), ``"reverse"``
+            (``jax.value_and_grad`` through the checkpointed run), or ``"auto"`` (forward
+            up to :data:`FORWARD_UP_TO` values).
         out: directory for ``tune.json``, ``tune.png`` and the tuned run's
             ``summary.json``, ``final.h5`` and ``profiles.png``.
         **overrides: scene parameters and options, as for :func:`jaxsph.run` (``alpha``
@@ -528,6 +583,7 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
         raise ValueError(f"horizon must be an integer >= 1 steps, got {horizon}")
     if fixed_dt is not None and not (np.isfinite(fixed_dt) and fixed_dt > 0):
         raise ValueError(f"fixed_dt must be > 0, got {fixed_dt}")
+    mode = resolve_mode(mode, len(fit))
     if precision not in ("f64", "f32"):
         raise ValueError(f"precision must be 'f64' or 'f32', got {precision!r}")
     guess = dict(guess or {})
@@ -584,7 +640,7 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
                "target": tgt.label, "optimizer": optimizer, "learning_rate": learning_rate,
                "iterations_budget": int(iterations), "tol": tol, "precision": precision,
                "fixed_dt": dt, "steps_per_run": sum(k for _, k in segments(spec.times, dt)),
-               "checkpoint_every": checkpoint_every, "horizon": horizon,
+               "checkpoint_every": checkpoint_every, "horizon": horizon, "mode": mode,
                "before": {"params": _values(base), "l1": before.summary.get("l1")},
                "iterations": history}
     if initial_fit:
@@ -606,7 +662,8 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
         def lbfgs_update(grad, opt_state, u, val):
             return opt.update(grad, opt_state, u, value=val, grad=grad, value_fn=value)
 
-        return jax.jit(jax.value_and_grad(fn, has_aux=True)), jax.jit(lbfgs_update)
+        grad_of = (forward_value_and_grad if mode == "forward" else jax.value_and_grad)
+        return jax.jit(grad_of(fn, has_aux=True)), jax.jit(lbfgs_update)
 
     vg, lbfgs_step = compile_loss(search, nbrs)
     opt_state = opt.init(u)

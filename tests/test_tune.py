@@ -80,6 +80,10 @@ def _fd_check(steps, n=40, t_end=0.1, rtol=1e-6):
     u0["p_left"] = tuning.unconstrained(0.9)
     grad = jax.jit(jax.grad(lambda u: fn(u)[0]))(u0)
     value = jax.jit(lambda u: fn(u)[0])
+    # forward mode (one tangent per value) gives the same gradient and value
+    (v_fwd, aux), g_fwd = jax.jit(tuning.forward_value_and_grad(fn, has_aux=True))(u0)
+    assert float(v_fwd) == pytest.approx(float(value(u0)), rel=1e-13)
+    assert aux["state"].particles.position.shape == particles.position.shape
     for k in u0:
         eps = 1e-5
         up, um = dict(u0), dict(u0)
@@ -87,6 +91,7 @@ def _fd_check(steps, n=40, t_end=0.1, rtol=1e-6):
         fd = (float(value(up)) - float(value(um))) / (2 * eps)
         assert np.isfinite(float(grad[k]))
         assert float(grad[k]) == pytest.approx(fd, rel=rtol), k
+        assert float(g_fwd[k]) == pytest.approx(float(grad[k]), rel=1e-9), k
 
 
 def test_tuning_gradient_matches_finite_differences():
@@ -133,6 +138,7 @@ def test_tune_lowers_the_loss_and_writes_its_files(tmp_path):
                       out=tmp_path / "t")
     hist = res.history
     assert len(hist) == 6 and hist[0]["params"]["alpha"] == pytest.approx(1.0)
+    assert res.summary["mode"] == "forward"  # "auto" with two values
     assert res.summary["best_loss"] < hist[0]["loss"]
     # the checked runs: the tuned values lower L1(rho) on a fresh run
     before, after = res.summary["before"]["l1"]["rho"], res.summary["after"]["l1"]["rho"]
@@ -151,7 +157,9 @@ def test_tune_lowers_the_loss_and_writes_its_files(tmp_path):
 
 @pytest.mark.slow
 def test_lbfgs_runs_and_lowers_the_loss():
-    res = jaxsph.tune("sod", n=20, t_end=0.03, iterations=3, optimizer="lbfgs", fit="alpha")
+    res = jaxsph.tune("sod", n=20, t_end=0.03, iterations=3, optimizer="lbfgs", fit="alpha",
+                      mode="reverse")
+    assert res.summary["mode"] == "reverse"
     assert res.summary["best_loss"] < res.history[0]["loss"]
     assert res.summary["tuned"]["beta"] == pytest.approx(2.0)
 
@@ -171,7 +179,8 @@ def test_tune_errors_come_before_anything_compiles(tmp_path, monkeypatch):
              (dict(fit="p_middle"), "choose from alpha, beta, gamma, p_left, p_right"),
              (dict(fit="alpha", guess={"p_left": 0.5}), "fit does not name"),
              (dict(fit="p_left", guess={"p_left": -1.0}), "> 0"),
-             (dict(fit="gamma", guess={"gamma": 1.5}), "cannot set gamma")]
+             (dict(fit="gamma", guess={"gamma": 1.5}), "cannot set gamma"),
+             (dict(mode="backward"), "mode must be one of auto, forward, reverse")]
     for kw, words in cases:
         with pytest.raises(ValueError, match=words):
             tuning.tune("sod", n=20, **kw)
@@ -264,6 +273,13 @@ def test_tune_fits_an_initial_quantity(tmp_path):
     assert s["iterations"][0]["params"]["p_left"] == pytest.approx(0.5, rel=1e-12)
     done = json.loads((tmp_path / "summary.json").read_text())
     assert done["parameters"]["p_left"] == pytest.approx(q["recovered"], rel=1e-12)
+
+
+def test_auto_mode_is_forward_for_a_few_values():
+    assert tuning.resolve_mode("auto", 1) == "forward"
+    assert tuning.resolve_mode("auto", tuning.FORWARD_UP_TO) == "forward"
+    assert tuning.resolve_mode("auto", tuning.FORWARD_UP_TO + 1) == "reverse"
+    assert tuning.resolve_mode("reverse", 1) == "reverse"
 
 
 def test_truncated_horizon_holds_the_earlier_state_fixed():
