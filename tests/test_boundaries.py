@@ -149,6 +149,7 @@ def test_a_density_ratio_of_no_small_integers_runs():
     np.testing.assert_allclose(np.median(f["pressure"][star]), 1691.64, rtol=0.02)
 
 
+@pytest.mark.slow
 def test_vacuum_side_expands_with_the_exact_front():
     """Gas against vacuum: the rarefaction fan and its front, u_L + 2 c_L / (gamma - 1)."""
     gamma, t = 1.4, 0.06
@@ -167,7 +168,8 @@ def test_vacuum_side_expands_with_the_exact_front():
     assert res.summary["l1"]["rho"] < 3e-3 and res.summary["l1"]["v"] < 4e-3
 
 
-@pytest.mark.parametrize("boundary", [pytest.param("mirror", marks=pytest.mark.slow), "walls"])
+@pytest.mark.slow
+@pytest.mark.parametrize("boundary", ["mirror", "walls"])
 def test_colliding_streams_run_and_match_the_two_shocks(boundary):
     """Streams at +-2 collide at x = 0 (two shocks); the receding far ends no longer refuse."""
     res = jaxsph.run("sod", n=400, rho_left=1.0, v_left=2.0, p_left=1.0, rho_right=1.0,

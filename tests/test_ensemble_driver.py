@@ -29,6 +29,7 @@ def _close(a, b, what):
                                err_msg=what)
 
 
+@pytest.mark.slow
 def test_batch_recovers_for_all_and_reports_a_failed_member():
     """Lists sized with no headroom overflow as the shocks form: the batch re-allocates
     and re-runs the chunk for every member, and each finished member equals its own run
@@ -92,6 +93,7 @@ def test_sampling_grid_uniform_and_lhs():
         sample_members(vary, 4, "lhs")
 
 
+@pytest.mark.slow
 def test_ensemble_api_files_and_single_run_figures(tmp_path):
     """``jaxsph.ensemble``: each member's L1 and conservation equal those of
     ``jaxsph.run`` with its values, and final.h5 holds the members' states on a member
@@ -120,6 +122,7 @@ def test_ensemble_api_files_and_single_run_figures(tmp_path):
     assert summary["l1"]["rho"]["min"] == pytest.approx(min(l1))
 
 
+@pytest.mark.slow
 def test_perturbed_members_differ_by_seed():
     """Each member's initial positions move by at most ``perturb`` spacings of its own
     particle, differently for each member, and the same again for the same seed."""

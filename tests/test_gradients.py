@@ -31,7 +31,8 @@ def _loss_fn(scene, p, search, nbrs, fixed_dt, k=79, checkpoint_every=None):
     return loss, (jnp.asarray(1.0), jnp.asarray(2.0), p.internal_energy[k], scene.params.gamma)
 
 
-@pytest.mark.parametrize("fixed_dt", [2e-4, None], ids=["fixed-dt", "courant-dt"])
+@pytest.mark.parametrize("fixed_dt", [pytest.param(2e-4, marks=pytest.mark.slow), None],
+                         ids=["fixed-dt", "courant-dt"])
 def test_trajectory_gradient_matches_finite_differences(sod_small, fixed_dt):
     """d loss / d (alpha, beta, e_79, gamma) through 40 steps, relative 1e-5.
 
@@ -62,6 +63,7 @@ def test_trajectory_gradient_matches_finite_differences(sod_small, fixed_dt):
         assert abs(g - fd) <= 1e-5 * abs(fd), f"{name}: autodiff {g:.10e} vs FD {fd:.10e}"
 
 
+@pytest.mark.slow
 def test_checkpointed_gradient_equals_plain_gradient(sod_small):
     loss, args = _loss_fn(*sod_small, fixed_dt=2e-4)
     loss_ck, _ = _loss_fn(*sod_small, fixed_dt=2e-4, checkpoint_every=8)

@@ -45,8 +45,9 @@ def _cloud(dim, n_side, boundary, seed, box=None):
     return physics, x, mass, h, search, nbrs, rng
 
 
-@pytest.mark.parametrize("dim,boundary", [(2, "open"), (2, (("wall", "open"), "periodic")),
-                                          (3, "open")])
+@pytest.mark.parametrize("dim,boundary", [
+    (2, "open"), pytest.param(2, (("wall", "open"), "periodic"), marks=pytest.mark.slow),
+    pytest.param(3, "open", marks=pytest.mark.slow)])
 def test_iad_gradient_of_a_linear_field_is_exact_on_a_disordered_cloud(dim, boundary):
     """sum_b V_b (f_b - f_a) G_a is grad f to round-off for a linear f at every particle,
     at the open edges and beside a wall too; the kernel gradient is off by percents."""

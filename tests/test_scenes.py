@@ -57,6 +57,7 @@ def test_sound_wave_travels_in_2d_and_3d(dim):
     _conserves(res, energy_tol=1e-10, momentum_tol=1e-10)
 
 
+@pytest.mark.slow
 def test_sound_wave_2d_with_a_wide_kernel_converges_at_second_order():
     """With the kernel gradient at h = 1.2 dx the 2-D wave's error levels off (a fixed phase
     error from the lattice sums: 4.7e-7 at 128, 4.0e-7 at 256); at h = 2.4 dx that error is

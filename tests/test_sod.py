@@ -17,6 +17,7 @@ def sod_l1(n):
     return _sod_l1(n)
 
 
+@pytest.mark.slow
 def test_sod_converges_at_three_resolutions():
     ns = [180, 360, 720]
     errs = [sod_l1(n)[0] for n in ns]

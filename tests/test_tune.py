@@ -282,6 +282,7 @@ def test_auto_mode_is_forward_for_a_few_values():
     assert tuning.resolve_mode("reverse", 1) == "reverse"
 
 
+@pytest.mark.slow
 def test_truncated_horizon_holds_the_earlier_state_fixed():
     """horizon: the value is unchanged, no gradient reaches the initial state behind it,
     and alpha's gradient is that of the last steps alone (not the whole run's)."""
