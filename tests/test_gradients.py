@@ -31,8 +31,8 @@ def _loss_fn(scene, p, search, nbrs, fixed_dt, k=79, checkpoint_every=None):
     return loss, (jnp.asarray(1.0), jnp.asarray(2.0), p.internal_energy[k], scene.params.gamma)
 
 
-@pytest.mark.parametrize("fixed_dt", [pytest.param(2e-4, marks=pytest.mark.slow), None],
-                         ids=["fixed-dt", "courant-dt"])
+@pytest.mark.slow
+@pytest.mark.parametrize("fixed_dt", [2e-4, None], ids=["fixed-dt", "courant-dt"])
 def test_trajectory_gradient_matches_finite_differences(sod_small, fixed_dt):
     """d loss / d (alpha, beta, e_79, gamma) through 40 steps, relative 1e-5.
 

@@ -323,8 +323,8 @@ def test_compacted_pairs_are_the_listed_pairs_inside_their_supports(dim, boundar
     assert int(bits) & COMPACT_FULL
 
 
-@pytest.mark.parametrize("boundary", ["periodic", pytest.param(
-    (("wall", "wall"), ("wall", "open")), marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("boundary", ["periodic", (("wall", "wall"), ("wall", "open"))])
 def test_compacted_physics_equals_the_list_blocks(boundary):
     """CALCFORCE on the compacted pairs gives the derivatives of the list's own blocks
     (a wide range of h, walls with their ghosts) to rounding, and so do their gradients."""

@@ -107,6 +107,7 @@ def test_sedov_reference_radius_is_the_similarity_constant():
     assert shock_radius(1.0, 1.0, 1.0, 5.0 / 3.0, 3) == pytest.approx(1.15167, abs=2e-5)
 
 
+@pytest.mark.slow
 def test_noh_2d_plateau_and_shock_position():
     """A 2-D Noh implosion at 30^2 per side to t = 0.6: the shocked plateau near 16 and the
     shock near r = t/3 = 0.2 (its half-height point sits about a smoothing length ahead at
