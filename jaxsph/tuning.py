@@ -378,10 +378,10 @@ def forward_value_and_grad(fn: Callable, has_aux: bool = False) -> Callable:
     step count, and the time is the run's plus one tangent pass per value (measured on Sod
     720 over 1000 steps, 2.3 times the forward run for two values, against 4.3 for the
     checkpointed reverse pass; on a 2-D lattice 4.4 against 8.3;
-    ``benchmarks/bench_gradients.py --modes``). Worth it for a
-    few values (alpha and beta, an initial pressure); for many, reverse mode
-    (``jax.value_and_grad``) costs less. Returns ``fn``'s value (and aux) and the gradient
-    as a dict like ``u``, equal to reverse mode's to round-off.
+    ``benchmarks/bench_gradients.py --modes``). Worth it for a few values (alpha and beta,
+    an initial pressure); for many, reverse mode (``jax.value_and_grad``) costs less.
+    Returns ``fn``'s value (and aux) and the gradient as a dict like ``u``, equal to reverse
+    mode's to round-off.
     """
 
     def vg(u: dict):
