@@ -39,3 +39,27 @@ def write_json(name: str, payload: dict) -> Path:
     path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2, default=float))
     return path
+
+
+def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=None):
+    """A production chunk of ``steps`` steps (no observation), compiled at ``particles``:
+    ``(compiled, state, nbrs, t_end, dt_min, compile_s)``; ``compiled(state, nbrs, params,
+    t_end, dt_min)`` runs it. Prepares (allocates the list) unless ``search, nbrs`` given."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    import jaxsph
+    from jaxsph.integrate import bootstrap, make_chunk
+
+    if search is None:
+        particles, search, nbrs = jaxsph.prepare(particles, params, physics)
+    state = jax.jit(bootstrap, static_argnames=("physics", "search"))(
+        particles, nbrs, params, physics=physics, search=search)
+    chunk = jax.jit(make_chunk(physics, search, steps, with_observe=False))
+    t_end = jnp.asarray(1e9, physics.dtype)
+    dt_min = jnp.asarray(0.0, physics.dtype)
+    t0 = time.perf_counter()
+    compiled = chunk.lower(state, nbrs, params, t_end, dt_min).compile()
+    return compiled, state, nbrs, t_end, dt_min, time.perf_counter() - t0

@@ -15,12 +15,10 @@ import argparse
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from _common import machine, median, table, write_json
+from _common import compiled_chunk, machine, median, table, write_json
 
 import jaxsph
-from jaxsph.integrate import bootstrap, make_chunk
 from jaxsph.neighbors import list_stats
 
 
@@ -29,14 +27,8 @@ def measure(n: int, steps: int, repeats: int, precision: str, label: str, **phys
     physics = scene.physics.replace(precision=precision)
     params = scene.params.astype(physics.dtype)
     p, search, nbrs = jaxsph.prepare(scene.particles, params, physics)
-    state = jax.jit(bootstrap, static_argnames=("physics", "search"))(p, nbrs, params,
-                                                                  physics=physics, search=search)
-    chunk = jax.jit(make_chunk(physics, search, steps, with_observe=False))
-    t_end = jnp.asarray(1e9, physics.dtype)
-    dt_min = jnp.asarray(0.0, physics.dtype)
-    t0 = time.perf_counter()
-    compiled = chunk.lower(state, nbrs, params, t_end, dt_min).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(p, params, physics, steps,
+                                                                     search, nbrs)
     times = []
     s, nb = state, nbrs
     for _ in range(repeats):

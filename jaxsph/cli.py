@@ -322,12 +322,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a scene parameter or option for every member (repeatable)")
     d.add_argument("--precision", choices=("f32", "f64"), default="f64")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
-    t = sub.add_parser("tune", help="fit alpha, beta (or gamma), or an initial quantity "
+    t = sub.add_parser("tune", help="fit alpha, beta (gamma, alpha_u), or an initial quantity "
                        "(Sod's p_left, Sedov's energy), to a target by gradient")
     t.add_argument("scene", help="scene name (see 'jaxsph scenes')")
     t.add_argument("--fit", default="alpha,beta",
-                   help="the parameters to fit, comma-separated (alpha, beta, gamma, or the "
-                   "scene's initial quantities: sod p_left, p_right; sedov energy)")
+                   help="the parameters to fit, comma-separated (alpha, beta, gamma; alpha_u "
+                   "with --set conductivity=price2008; or the scene's initial quantities: "
+                   "sod p_left, p_right; sedov energy)")
     t.add_argument("--guess", action="append", metavar="KEY=VALUE",
                    help="the starting value of a fitted quantity (default: the scene's; "
                    "the target keeps the scene's own)")

@@ -3,7 +3,7 @@
 Three kinds of data flow through the engine (DESIGN.md):
 
 - :class:`Particles`: the per-particle state, a pytree of arrays.
-- :class:`Params`: the differentiable numbers (alpha, beta, gamma), a pytree of
+- :class:`Params`: the differentiable numbers (alpha, beta, gamma, alpha_u), a pytree of
   scalars. They are traced arguments, never constants baked into compiled code, so
   ``jax.grad`` with respect to them is a supported use.
 - :class:`Physics`: the static, hashable choices (dimension, box, kernel,
@@ -30,6 +30,7 @@ from .boundary import check_positions, normalize_boundary
 FORMULATIONS = ("gradh", "averaged")
 VISCOSITIES = ("monaghan", None)
 SWITCHES = (None, "balsara")
+CONDUCTIVITIES = (None, "price2008", "velocity")
 GRADIENTS = ("kernel", "iad")
 EOS_CHOICES = ("ideal", "isothermal")
 
@@ -66,20 +67,24 @@ class Particles(eqx.Module):
 
 
 class Params(eqx.Module):
-    """Differentiable scalars: Monaghan viscosity ``alpha``, ``beta`` and adiabatic ``gamma``."""
+    """Differentiable scalars: Monaghan viscosity ``alpha``, ``beta``, adiabatic ``gamma`` and
+    the artificial conductivity's ``alpha_u`` (used only where ``Physics.conductivity`` is
+    set; it defaults to 1, so ``Params(alpha, beta, gamma)`` still builds)."""
 
     alpha: Array
     beta: Array
     gamma: Array
+    alpha_u: Array = 1.0
 
     @staticmethod
     def create(alpha: float = 1.0, beta: float = 2.0, gamma: float = 5.0 / 3.0,
-               dtype=jnp.float64) -> Params:
+               alpha_u: float = 1.0, dtype=jnp.float64) -> Params:
         return Params(jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype),
-                      jnp.asarray(gamma, dtype))
+                      jnp.asarray(gamma, dtype), jnp.asarray(alpha_u, dtype))
 
     def astype(self, dtype) -> Params:
-        return Params(*(jnp.asarray(x, dtype) for x in (self.alpha, self.beta, self.gamma)))
+        return Params(*(jnp.asarray(x, dtype) for x in (self.alpha, self.beta, self.gamma,
+                                                         self.alpha_u)))
 
 
 @dataclass(frozen=True)
@@ -113,6 +118,13 @@ class Physics:
             ``C_a = [sum_b (m_b/rho_b) (r_b - r_a)(r_b - r_a)^T W(r_ab, h_a)]^-1``, which makes
             the gradient of a linear field exact on any particle arrangement); not built
             unless asked for.
+        conductivity: None, "price2008" or "velocity": the artificial conductivity of
+            Price (2008), ``de_a/dt += sum_b m_b alpha_u v_sig^u (e_a - e_b) / rhobar_ab
+            F_ab`` (SPEC.md section 10), with ``v_sig^u = sqrt(|P_a - P_b| / rhobar_ab)``
+            ("price2008": it acts at contacts, where the pressure is continuous and e is
+            not, and vanishes where P is smooth) or ``|v_ab . rhat_ab|`` on approaching
+            pairs ("velocity", Wadsley et al. 2008: it acts in shocks and also where a
+            pressure gradient is physical, as under gravity). Not built unless asked for.
         eos: "ideal" (P = (gamma-1) rho e) or "isothermal" (P = c0^2 rho, c0^2 = (gamma-1) e).
         cfl: Courant factor C_cfl (SPEC.md section 7).
         force_cfl: the force-criterion factor C_f.
@@ -131,6 +143,7 @@ class Physics:
     viscosity: str | None = "monaghan"
     viscosity_switch: str | None = None
     gradient: str = "kernel"
+    conductivity: str | None = None
     eos: str = "ideal"
     cfl: float = 0.3
     force_cfl: float = 0.25
@@ -163,6 +176,9 @@ class Physics:
             raise ValueError("viscosity_switch needs a viscosity to switch")
         if self.gradient not in GRADIENTS:
             raise ValueError(f"gradient must be one of {GRADIENTS}, got {self.gradient!r}")
+        if self.conductivity not in CONDUCTIVITIES:
+            raise ValueError(f"conductivity must be one of {CONDUCTIVITIES}, got "
+                             f"{self.conductivity!r}")
         if self.eos not in EOS_CHOICES:
             raise ValueError(f"eos must be one of {EOS_CHOICES}, got {self.eos!r}")
         for name in ("eta_h", "cfl", "force_cfl", "h_tol"):
@@ -237,7 +253,7 @@ def validate_particles(p: Particles, physics: Physics, where: str = "particles")
 
 def validate_params(params: Params) -> None:
     """Host-side checks of the differentiable parameters (concrete values only)."""
-    for name in ("alpha", "beta", "gamma"):
+    for name in ("alpha", "beta", "gamma", "alpha_u"):
         v = np.asarray(getattr(params, name))
         if v.shape != ():
             raise ValueError(f"params.{name} must be a scalar, got shape {v.shape}")
@@ -246,5 +262,7 @@ def validate_params(params: Params) -> None:
     if float(params.alpha) < 0 or float(params.beta) < 0:
         raise ValueError(f"alpha and beta must be >= 0, got alpha={float(params.alpha)}, "
                          f"beta={float(params.beta)}")
+    if float(params.alpha_u) < 0:
+        raise ValueError(f"alpha_u must be >= 0, got {float(params.alpha_u)}")
     if float(params.gamma) <= 1:
         raise ValueError(f"gamma must be > 1, got {float(params.gamma)}")

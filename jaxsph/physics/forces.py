@@ -154,11 +154,27 @@ def balsara(div: Array, curl: Array, c: Array, h: Array) -> Array:
     return jnp.where(den > 0, jnp.abs(div) / jnp.where(den > 0, den, 1.0), 1.0)
 
 
+def conductivity_signal(vr: Array, r: Array, dP: Array, rho_bar: Array,
+                        physics: Physics) -> Array:
+    """The conductivity's signal speed on pair slots: ``sqrt(|P_a - P_b| / rhobar)``
+    ("price2008") or ``|v_ab . rhat|`` on approaching pairs ("velocity"); both with
+    guards that keep the value and its derivative finite where they vanish."""
+    if physics.conductivity == "price2008":
+        x = jnp.abs(dP) / rho_bar
+        ok = x > 0
+        return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+    ok = (vr < 0) & (r > 0)
+    return jnp.where(ok, -vr / jnp.where(ok, r, 1.0), 0.0)
+
+
 def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Array,
                  P: Array, c: Array, omega: Array, params: Params, physics: Physics,
-                 switch: Array | None = None, iad: tuple | None = None):
-    """Per-row (accel, de/dt, max |mu|) of one pair block (SPEC.md sections 3-6); ``iad`` is
-    ``(C, ok)`` of :func:`iad_matrix` when the pressure terms take the integral gradients."""
+                 switch: Array | None = None, iad: tuple | None = None,
+                 energy: Array | None = None):
+    """Per-row (accel, de/dt, max |mu|) of one pair block (SPEC.md sections 3-6, and the
+    conductivity of section 10 from ``energy`` [n] where ``physics.conductivity`` is set);
+    ``iad`` is ``(C, ok)`` of :func:`iad_matrix` when the pressure terms take the integral
+    gradients."""
     kernel, dim = physics.kernel_obj, physics.dim
     j = blk.idx
     row = blk.gather_rows
@@ -170,11 +186,26 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
         pa = P / (rho * rho)
     # The neighbours' fields in one gather: its transpose in reverse mode is one scatter of
     # [R, K, F] instead of one per field (a scatter costs about the same for any F on CPU).
-    cols = [h, pa] + ([c, rho] if physics.viscosity is not None else [])
+    conduct = physics.conductivity is not None
+    cols = [h, pa]
+    if physics.viscosity is not None:
+        cols += [c]
+    if physics.viscosity is not None or conduct:
+        cols += [rho]
+    if conduct:
+        cols += [P, energy]
     gathered = jnp.concatenate([jnp.stack(cols, axis=-1), velocity], axis=-1)[j]
     h_j, pa_j = gathered[..., 0], gathered[..., 1]
+    at = 2
     if physics.viscosity is not None:
-        c_j, rho_j = gathered[..., 2], gathered[..., 3]
+        c_j = gathered[..., at]
+        at += 1
+    if physics.viscosity is not None or conduct:
+        rho_j = gathered[..., at]
+        rho_bar = 0.5 * (row(rho)[:, None] + rho_j)
+        at += 1
+    if conduct:
+        P_j, e_j = gathered[..., at], gathered[..., at + 1]
     v_j = gathered[..., len(cols):]
     if blk.flip is not None:
         v_j = v_j * blk.flip[:, None, :]
@@ -204,20 +235,29 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
     else:
         coef = mb * (row(pa)[:, None] + pa_j) * f_bar
         dedt = row(pa) * jnp.sum(mb * f_bar * vr, axis=1)
+    # Each optional term under its own name scope: a test reads the step's jaxpr for them.
     if physics.viscosity is not None:
-        h_bar = 0.5 * (h_row[:, None] + h_j)
-        c_bar = 0.5 * (row(c)[:, None] + c_j)
-        rho_bar = 0.5 * (row(rho)[:, None] + rho_j)
-        pi, mu = monaghan_pi(vr, blk.r, c_bar, rho_bar, h_bar, params)
-        if switch is not None:
-            pi = pi * 0.5 * (row(switch)[:, None] + switch[j])
-        pi = jnp.where(blk.mask, pi, 0.0)
-        coef = coef + mb * pi * f_bar
-        dedt = dedt + 0.5 * jnp.sum(mb * pi * f_bar * vr, axis=1)
-        in_support = blk.mask & (blk.r < kernel.support * jnp.maximum(h_row[:, None], h_j))
-        mu_max = jnp.max(jnp.where(in_support, jnp.abs(mu), 0.0), axis=1)
+        with jax.named_scope("viscosity"):
+            h_bar = 0.5 * (h_row[:, None] + h_j)
+            c_bar = 0.5 * (row(c)[:, None] + c_j)
+            pi, mu = monaghan_pi(vr, blk.r, c_bar, rho_bar, h_bar, params)
+            if switch is not None:
+                pi = pi * 0.5 * (row(switch)[:, None] + switch[j])
+            pi = jnp.where(blk.mask, pi, 0.0)
+            coef = coef + mb * pi * f_bar
+            dedt = dedt + 0.5 * jnp.sum(mb * pi * f_bar * vr, axis=1)
+            in_support = blk.mask & (blk.r < kernel.support
+                                     * jnp.maximum(h_row[:, None], h_j))
+            mu_max = jnp.max(jnp.where(in_support, jnp.abs(mu), 0.0), axis=1)
     else:
         mu_max = jnp.zeros_like(h_row)
+    if conduct:
+        # Price (2008): de_a/dt += sum_b m_b alpha_u v_sig (e_a - e_b) / rhobar F_ab, with
+        # grad_a W_ab = rhat F_ab, F_ab = r f_bar <= 0: heat flows from the hotter particle.
+        with jax.named_scope("conductivity"):
+            vsig = conductivity_signal(vr, blk.r, row(P)[:, None] - P_j, rho_bar, physics)
+            flux = mb * vsig * (row(energy)[:, None] - e_j) / rho_bar * f_bar * blk.r
+            dedt = dedt + params.alpha_u * jnp.sum(flux, axis=1)
     accel = -jnp.sum(coef[..., None] * blk.dr, axis=1)
     if pressure_force is not None:
         accel = accel + pressure_force
@@ -242,12 +282,13 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
     P, c = pressure_and_sound_speed(rho, internal_energy, params, physics)
     switch = None
     if physics.viscosity_switch == "balsara":
-        div, curl = jax.named_call(velocity_gradient, name="velocity_gradient")(
-            blocks, velocity, mass, h, rho, physics)
-        switch = balsara(div, curl, c, h)
+        with jax.named_scope("viscosity_switch"):
+            div, curl = velocity_gradient(blocks, velocity, mass, h, rho, physics)
+            switch = balsara(div, curl, c, h)
     iad = None
     if physics.gradient == "iad":
-        iad = jax.named_call(iad_matrix, name="iad_matrix")(blocks, mass, h, rho, physics)
+        with jax.named_scope("iad"):
+            iad = iad_matrix(blocks, mass, h, rho, physics)
 
     def force_pass():
         accel = jnp.zeros_like(position)
@@ -255,7 +296,7 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         mu_max = jnp.zeros_like(h)
         for blk in blocks:
             a, de, mu = _block_terms(blk, velocity, mass, h, rho, P, c, dens.omega, params,
-                                     physics, switch, iad)
+                                     physics, switch, iad, internal_energy)
             accel, dedt = blk.scatter_many((accel, dedt), (a, de))
             mu_max = (jnp.maximum(mu_max, mu) if blk.all_rows
                       else mu_max.at[blk.rows].max(mu, mode="drop"))

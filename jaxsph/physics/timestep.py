@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -18,7 +19,8 @@ def courant_dt(h: Array, c: Array, mu_max: Array, accel: Array, params: Params,
     if physics.viscosity is None:
         signal = c
     else:
-        signal = c + 1.2 * (params.alpha * c + params.beta * mu_max)
+        with jax.named_scope("viscosity"):
+            signal = c + 1.2 * (params.alpha * c + params.beta * mu_max)
     inf = jnp.asarray(jnp.inf, h.dtype)
     # signal == 0 (cold gas at rest) imposes no limit; a NaN signal stays NaN so that the
     # host check sees it instead of the particle silently dropping out of the minimum.

@@ -18,10 +18,11 @@ from ..state import Params, Particles, Physics
 
 # Options every scene accepts through ``--set`` / keyword arguments.
 PHYSICS_OPTIONS = ("kernel", "formulation", "adaptive_h", "eta_h", "h_iterations", "h_tol",
-                   "viscosity", "viscosity_switch", "gradient", "eos", "cfl",
-                   "force_cfl")
-PARAM_OPTIONS = ("alpha", "beta")
-NULLABLE = ("viscosity", "viscosity_switch")  # options that accept "none" to switch a term off
+                   "viscosity", "viscosity_switch", "gradient", "conductivity", "eos",
+                   "cfl", "force_cfl")
+PARAM_OPTIONS = ("alpha", "beta", "alpha_u")
+# Options that accept "none" to switch a term off.
+NULLABLE = ("viscosity", "viscosity_switch", "conductivity")
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,7 @@ def scene_parameters(name: str) -> dict[str, Any]:
     """All parameters that scene ``name`` accepts, with defaults (scene, physics, params)."""
     spec = get_spec(name)
     out = dict(spec.defaults)
-    out.update({"alpha": 1.0, "beta": 2.0} | spec.param_defaults)
+    out.update({"alpha": 1.0, "beta": 2.0, "alpha_u": 1.0} | spec.param_defaults)
     for k, v in (_physics_defaults() | spec.physics_defaults).items():
         out.setdefault(k, v)
     return out
@@ -205,7 +206,8 @@ def make_scene(name: str, **overrides: Any) -> Scene:
     physics = scene.physics
     params = Params.create(alpha=params_kw.get("alpha", float(scene.params.alpha)),
                            beta=params_kw.get("beta", float(scene.params.beta)),
-                           gamma=float(scene.params.gamma))
+                           gamma=float(scene.params.gamma),
+                           alpha_u=params_kw.get("alpha_u", float(scene.params.alpha_u)))
     values = dict(scene.values)
     values.update(physics_kw)
     values.update(params_kw)
