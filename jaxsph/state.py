@@ -123,8 +123,9 @@ class Physics:
             F_ab`` (SPEC.md section 10), with ``v_sig^u = sqrt(|P_a - P_b| / rhobar_ab)``
             ("price2008": it acts at contacts, where the pressure is continuous and e is
             not, and vanishes where P is smooth) or ``|v_ab . rhat_ab|`` on approaching
-            pairs ("velocity", Wadsley et al. 2008: it acts in shocks and also where a
-            pressure gradient is physical, as under gravity). Not built unless asked for.
+            pairs ("velocity", after Wadsley et al. 2008: it acts where the gas converges,
+            as in shocks, and not across a pressure gradient held in equilibrium, as under
+            gravity). Not built unless asked for.
         eos: "ideal" (P = (gamma-1) rho e) or "isothermal" (P = c0^2 rho, c0^2 = (gamma-1) e).
         cfl: Courant factor C_cfl (SPEC.md section 7).
         force_cfl: the force-criterion factor C_f.
