@@ -14,9 +14,14 @@ The square (Saitoh & Makino 2013; 2-D, a contact in pressure balance moving diag
 t = 1) with the same options: its L1(rho)/<rho>, L1(P)/p, max |P - p|/p and the fraction of
 its particles that stay inside the moved square.
 
+The Gresho vortex (2-D, a shear flow in pressure balance, to t = 1; its scene's M6 kernel at
+h = 2.4 dx) with no switch, Balsara's and Morris & Monaghan's: L1(v_phi) for r < 0.5 and the
+kinetic energy kept.
+
 Writes ``benchmarks/results/options.json`` and prints the tables. Usage::
 
-    python benchmarks/options.py [--sod-n 360 720 1440] [--square-n 64] [--options ...]
+    python benchmarks/options.py [--sod-n 360 720 1440] [--square-n 64] [--gresho-n 64]
+                                 [--options ...]
 """
 
 from __future__ import annotations
@@ -35,7 +40,12 @@ OPTIONS = {
     "conductivity=price2008": {"conductivity": "price2008"},
     "conductivity=velocity": {"conductivity": "velocity"},
     "viscosity_switch=balsara": {"viscosity_switch": "balsara"},
+    "viscosity_switch=mm97": {"viscosity_switch": "mm97"},
 }
+# The Gresho vortex runs with its scene's kernel and width (M6, h = 2.4 dx) and each switch.
+GRESHO = {"viscosity_switch=none": {"viscosity_switch": None},
+          "viscosity_switch=balsara": {"viscosity_switch": "balsara"},
+          "viscosity_switch=mm97": {"viscosity_switch": "mm97"}}
 WINDOW = 0.03
 
 
@@ -62,10 +72,14 @@ def sod_parts(frame: dict, t: float, gamma: float = 1.4) -> tuple[dict, float]:
     return parts, blip
 
 
-def run_sod(n: int, label: str, kw: dict) -> dict:
+def _timed(scene: str, n: int, kw: dict):
     t0 = time.perf_counter()
-    res = jaxsph.run("sod", n=n, **kw)
-    wall = time.perf_counter() - t0
+    res = jaxsph.run(scene, n=n, **kw)
+    return res, time.perf_counter() - t0
+
+
+def run_sod(n: int, label: str, kw: dict) -> dict:
+    res, wall = _timed("sod", n, kw)
     f = res.frames[-1]
     parts, blip = sod_parts(f, float(f["time"]))
     l1 = res.summary["l1"]
@@ -77,19 +91,25 @@ def run_sod(n: int, label: str, kw: dict) -> dict:
 
 
 def run_square(n: int, label: str, kw: dict) -> dict:
-    t0 = time.perf_counter()
-    res = jaxsph.run("square", n=n, **kw)
-    wall = time.perf_counter() - t0
+    res, wall = _timed("square", n, kw)
     m = res.summary["metrics"]
     return {"flow": "square", "n": n, "option": label, "l1_rho_rel": m["l1_rho_relative"],
             "l1_p_rel": m["l1_p_relative"], "max_p_dev": m["max_p_deviation"],
             "shape_kept": m["shape_kept"], "wall_s": wall}
 
 
+def run_gresho(n: int, label: str, kw: dict) -> dict:
+    res, wall = _timed("gresho", n, kw)
+    m = res.summary["metrics"]
+    return {"flow": "gresho", "n": n, "option": label, "l1_vphi": m["l1_v_phi"],
+            "kinetic_kept": m["kinetic_energy_kept"], "wall_s": wall}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sod-n", type=int, nargs="*", default=[360, 720, 1440])
     ap.add_argument("--square-n", type=int, nargs="*", default=[64])
+    ap.add_argument("--gresho-n", type=int, nargs="*", default=[64])
     ap.add_argument("--options", nargs="*", default=list(OPTIONS), choices=list(OPTIONS))
     ap.add_argument("--name", default="options")
     args = ap.parse_args()
@@ -102,6 +122,11 @@ def main() -> None:
         for label in args.options:
             square.append(run_square(n, label, OPTIONS[label]))
             print(f"done: square {n} {label}", flush=True)
+    gresho = []
+    for n in args.gresho_n:
+        for label, kw in GRESHO.items():
+            gresho.append(run_gresho(n, label, kw))
+            print(f"done: gresho {n} {label}", flush=True)
     if sod:
         print(table(sod, [("n", "n", "d"), ("option", "option", ""),
                           ("l1_rho", "L1 rho", ".3e"), ("l1_v", "L1 v", ".3e"),
@@ -117,8 +142,13 @@ def main() -> None:
                              ("l1_rho_rel", "L1 rho/<rho>", ".4f"),
                              ("l1_p_rel", "L1 P/p", ".4f"), ("max_p_dev", "max|P-p|/p", ".4f"),
                              ("shape_kept", "kept", ".3f"), ("wall_s", "wall s", ".1f")]))
+    if gresho:
+        print()
+        print(table(gresho, [("n", "n", "d"), ("option", "option", ""),
+                             ("l1_vphi", "L1 v_phi", ".4f"), ("kinetic_kept", "KE kept", ".3f"),
+                             ("wall_s", "wall s", ".1f")]))
     path = write_json(args.name, {"machine": machine(), "window": WINDOW, "sod": sod,
-                                  "square": square})
+                                  "square": square, "gresho": gresho})
     print(f"\nwrote {path}")
 
 

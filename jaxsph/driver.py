@@ -120,7 +120,7 @@ def frame_of(state: SimState, observed: dict | None = None) -> dict:
         "smoothing_length": np.asarray(obs["smoothing_length"]),
         "density": np.asarray(obs["density"]),
         "pressure": np.asarray(obs["pressure"]),
-    }
+    } | ({} if p.alpha is None else {"alpha": np.asarray(p.alpha)})
 
 
 def make_observer(physics: Physics, search: NeighborSearch) -> Callable:
@@ -178,7 +178,7 @@ def prepare(particles: Particles, params: Params, physics: Physics,
             raise ValueError("the initial smoothing-length solve gave a non-finite value; "
                              "check masses and positions")
         particles = Particles(particles.position, particles.velocity,
-                              particles.internal_energy, particles.mass, h)
+                              particles.internal_energy, particles.mass, h, particles.alpha)
         ratio = np.asarray(h / nbrs.h)
         if (ratio.max() <= settings.cutoff_margin and float(res) <= physics.h_tolerance):
             if ratio.min() < 0.9:

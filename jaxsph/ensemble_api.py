@@ -100,7 +100,7 @@ def perturb_positions(particles: Particles, scene: Scene, amplitude: float,
                 moved[:, k] = np.minimum(moved[:, k], L * (1.0 - 1e-9))
     dtype = np.asarray(particles.position).dtype
     return Particles(moved.astype(dtype), particles.velocity, particles.internal_energy,
-                     particles.mass, particles.smoothing_length)
+                     particles.mass, particles.smoothing_length, particles.alpha)
 
 
 def member_scenes(scene: str, members: int | None, vary=None, sampling: str = "grid",

@@ -68,13 +68,27 @@ class SimState(eqx.Module):
 
 def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics: Physics,
               search: NeighborSearch, time: float | Array = 0.0) -> SimState:
-    """DRIFT1(0) and the first CALCFORCE: ``v_pred = v, e_pred = e``."""
+    """DRIFT1(0) and the first CALCFORCE: ``v_pred = v, e_pred = e``. With the mm97 switch,
+    particles without an alpha start at the switch's ceiling ``params.alpha``."""
+    alpha = particles.alpha
+    if physics.viscosity_switch == "mm97":
+        if alpha is None:
+            alpha = jnp.full_like(particles.internal_energy, 1.0) * params.alpha
+    else:
+        alpha = None
     d = calcforce(particles.position, particles.velocity, particles.internal_energy,
-                  particles.mass, particles.smoothing_length, nbrs, params, physics, search)
+                  particles.mass, particles.smoothing_length, nbrs, params, physics, search,
+                  alpha)
     p = Particles(particles.position, particles.velocity, particles.internal_energy,
-                  particles.mass, d.smoothing_length)
+                  particles.mass, d.smoothing_length, alpha)
     dtype = particles.position.dtype
     return SimState(p, d, jnp.asarray(time, dtype), jnp.asarray(0, jnp.int32))
+
+
+def _bounded_alpha(alpha: Array) -> Array:
+    """A switch's alpha after an explicit update, kept >= 0 (a step longer than the decay
+    time would overshoot the floor)."""
+    return jnp.maximum(alpha, 0.0)
 
 
 def _halves(physics: Physics, search: NeighborSearch, fixed_dt: float | None):
@@ -94,17 +108,19 @@ def _halves(physics: Physics, search: NeighborSearch, fixed_dt: float | None):
         r = shift(p.position, p.velocity * half)                       # DRIFT1
         v_pred = p.velocity + d.accel * half
         e_pred = p.internal_energy + d.dedt * half
-        return r, v_pred, e_pred, dt, last
+        a_pred = None if p.alpha is None else _bounded_alpha(p.alpha + d.dalpha_dt * half)
+        return r, v_pred, e_pred, dt, last, a_pred
 
     def correct(state: SimState, mid, nbrs: NeighborList, params: Params, t_end: Array):
         p = state.particles
-        r, v_pred, e_pred, dt, last = mid
+        r, v_pred, e_pred, dt, last, a_pred = mid
         new = calcforce(r, v_pred, e_pred, p.mass, p.smoothing_length, nbrs, params,
-                        physics, search)                                # CALCFORCE
+                        physics, search, a_pred)                        # CALCFORCE
         v = p.velocity + new.accel * dt                                 # KICK
         e = p.internal_energy + new.dedt * dt
+        alpha = None if p.alpha is None else _bounded_alpha(p.alpha + new.dalpha_dt * dt)
         r = shift(r, v * 0.5 * dt)                                     # DRIFT2
-        particles = Particles(r, v, e, p.mass, new.smoothing_length)
+        particles = Particles(r, v, e, p.mass, new.smoothing_length, alpha)
         t = jnp.where(last, t_end, state.time + dt)
         return SimState(particles, new, t, state.step + 1)
 

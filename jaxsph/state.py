@@ -29,7 +29,7 @@ from .boundary import check_positions, normalize_boundary
 
 FORMULATIONS = ("gradh", "averaged")
 VISCOSITIES = ("monaghan", None)
-SWITCHES = (None, "balsara")
+SWITCHES = (None, "balsara", "mm97")
 CONDUCTIVITIES = (None, "price2008", "velocity")
 GRADIENTS = ("kernel", "iad")
 EOS_CHOICES = ("ideal", "isothermal")
@@ -44,6 +44,9 @@ class Particles(eqx.Module):
         internal_energy: ``[n]`` specific internal energy e.
         mass: ``[n]``.
         smoothing_length: ``[n]`` h (the current iterate for adaptive h).
+        alpha: ``[n]`` the per-particle viscosity alpha_a of the Morris & Monaghan switch
+            (``viscosity_switch="mm97"``), or None without it (the first force evaluation
+            sets it to ``params.alpha``, the switch's ceiling, where it is None).
     """
 
     position: Array
@@ -51,6 +54,7 @@ class Particles(eqx.Module):
     internal_energy: Array
     mass: Array
     smoothing_length: Array
+    alpha: Array | None = None
 
     @property
     def n(self) -> int:
@@ -61,30 +65,35 @@ class Particles(eqx.Module):
         return self.position.shape[1]
 
     def astype(self, dtype) -> Particles:
-        return Particles(*(jnp.asarray(x, dtype) for x in (
+        return Particles(*(None if x is None else jnp.asarray(x, dtype) for x in (
             self.position, self.velocity, self.internal_energy, self.mass,
-            self.smoothing_length)))
+            self.smoothing_length, self.alpha)))
 
 
 class Params(eqx.Module):
     """Differentiable scalars: Monaghan viscosity ``alpha``, ``beta``, adiabatic ``gamma`` and
     the artificial conductivity's ``alpha_u`` (used only where ``Physics.conductivity`` is
-    set; it defaults to 1, so ``Params(alpha, beta, gamma)`` still builds)."""
+    set), and the Morris & Monaghan switch's floor ``alpha_min`` and decay constant ``sigma``
+    (used only with ``viscosity_switch="mm97"``, whose ceiling is ``alpha``). The last three
+    have defaults (1, 0.1, 0.1), so ``Params(alpha, beta, gamma)`` still builds."""
 
     alpha: Array
     beta: Array
     gamma: Array
     alpha_u: Array = 1.0
+    alpha_min: Array = 0.1
+    sigma: Array = 0.1
 
     @staticmethod
     def create(alpha: float = 1.0, beta: float = 2.0, gamma: float = 5.0 / 3.0,
-               alpha_u: float = 1.0, dtype=jnp.float64) -> Params:
-        return Params(jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype),
-                      jnp.asarray(gamma, dtype), jnp.asarray(alpha_u, dtype))
+               alpha_u: float = 1.0, alpha_min: float = 0.1, sigma: float = 0.1,
+               dtype=jnp.float64) -> Params:
+        return Params(*(jnp.asarray(x, dtype) for x in (alpha, beta, gamma, alpha_u,
+                                                         alpha_min, sigma)))
 
     def astype(self, dtype) -> Params:
-        return Params(*(jnp.asarray(x, dtype) for x in (self.alpha, self.beta, self.gamma,
-                                                         self.alpha_u)))
+        return Params(*(jnp.asarray(x, dtype) for x in (
+            self.alpha, self.beta, self.gamma, self.alpha_u, self.alpha_min, self.sigma)))
 
 
 @dataclass(frozen=True)
@@ -108,9 +117,13 @@ class Physics:
         h_tol: the relative residual |rho_sum - rho(h)| / rho the solve must reach; a
             run stops with an error if any particle misses it.
         viscosity: "monaghan" or None (not built).
-        viscosity_switch: None or "balsara" (SPEC.md section 10: Pi_ab times the mean of
+        viscosity_switch: None, "balsara" (SPEC.md section 10: Pi_ab times the mean of
             f = |div v| / (|div v| + |curl v| + 1e-4 c / h), which turns the viscosity off in
-            shear); not built unless asked for.
+            shear) or "mm97" (Morris & Monaghan 1997: a per-particle alpha_a, part of the
+            particle state, with ``d alpha_a/dt = -(alpha_a - alpha_min) / tau_a +
+            max(-div v_a, 0) (alpha - alpha_a)``, ``tau_a = h_a / (sigma c_a)``; the pair
+            takes ``alpha_ab = (alpha_a + alpha_b)/2`` and ``beta_ab = (beta / alpha)
+            alpha_ab``, that is 2 alpha_ab at the defaults); not built unless asked for.
         gradient: how the pressure force and the compression work take their gradients:
             "kernel" (grad W, SPEC.md sections 4-5) or "iad" (the integral approach of
             Garcia-Senz et al. 2012 in its conservative form, Rosswog 2015: grad_a W_ab is
@@ -254,7 +267,7 @@ def validate_particles(p: Particles, physics: Physics, where: str = "particles")
 
 def validate_params(params: Params) -> None:
     """Host-side checks of the differentiable parameters (concrete values only)."""
-    for name in ("alpha", "beta", "gamma", "alpha_u"):
+    for name in ("alpha", "beta", "gamma", "alpha_u", "alpha_min", "sigma"):
         v = np.asarray(getattr(params, name))
         if v.shape != ():
             raise ValueError(f"params.{name} must be a scalar, got shape {v.shape}")
@@ -265,5 +278,9 @@ def validate_params(params: Params) -> None:
                          f"beta={float(params.beta)}")
     if float(params.alpha_u) < 0:
         raise ValueError(f"alpha_u must be >= 0, got {float(params.alpha_u)}")
+    if float(params.alpha_min) < 0:
+        raise ValueError(f"alpha_min must be >= 0, got {float(params.alpha_min)}")
+    if float(params.sigma) <= 0:
+        raise ValueError(f"sigma must be > 0, got {float(params.sigma)}")
     if float(params.gamma) <= 1:
         raise ValueError(f"gamma must be > 1, got {float(params.gamma)}")

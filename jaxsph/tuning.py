@@ -1,7 +1,8 @@
 """Tuning the differentiable parameters by gradient: ``jaxsph tune SCENE``, ``jaxsph.tune(...)``.
 
-A tuning run fits a subset of :class:`~jaxsph.state.Params` (alpha, beta, gamma, and the
-conductivity's alpha_u where the scene runs with ``conductivity``) to a target:
+A tuning run fits a subset of :class:`~jaxsph.state.Params` (alpha, beta, gamma; the
+conductivity's alpha_u where the scene runs with ``conductivity``; the Morris & Monaghan
+switch's alpha_min and sigma with ``viscosity_switch="mm97"``) to a target:
 
 - the scene's exact reference (Sod and the other shock tubes, Noh, Sedov, ...), or
 - a reference run: the ``final.h5`` of a finer run of the same scene, interpolated onto the
@@ -25,8 +26,8 @@ values). Its gradient is taken in forward mode for up to :data:`FORWARD_UP_TO` f
 length) and in reverse mode for more, through checkpointed chunks (``checkpoint_every``,
 default about the square root of the step count); ``mode`` chooses. optax drives the
 fit: Adam by default, L-BFGS (``optax.lbfgs``, with its zoom line search) on request.
-alpha, beta and alpha_u are kept >= 0 by fitting ``u`` with ``alpha = softplus(u)`` (gamma:
-``1 + softplus(u)``), so the learning rate is in ``u``.
+alpha, beta and the options' constants are kept >= 0 by fitting ``u`` with ``alpha =
+softplus(u)`` (gamma: ``1 + softplus(u)``), so the learning rate is in ``u``.
 
 Inverse problems: ``fit`` may also name an initial quantity of the scene (``Scene.initial``:
 Sod's ``p_left`` and ``p_right``, Sedov's blast ``energy``), started from ``guess``; the
@@ -72,7 +73,7 @@ from .state import Params, Physics
 
 FIELDS = ("rho", "v", "P", "e")
 NORMS = ("l1", "l2")
-PARAMETERS = ("alpha", "beta", "gamma", "alpha_u")
+PARAMETERS = ("alpha", "beta", "gamma", "alpha_u", "alpha_min", "sigma")
 OPTIMIZERS = ("adam", "lbfgs")
 RECOVER = NEIGHBOR_OVERFLOW | H_BEYOND_LIST | H_NOT_CONVERGED  # re-allocate and run again
 
@@ -340,7 +341,7 @@ def to_params(u: dict, base: Params) -> Params:
     for k, x in u.items():
         if k in PARAMETERS:
             vals[k] = (1.0 + jax.nn.softplus(x)) if k == "gamma" else jax.nn.softplus(x)
-    return Params(vals["alpha"], vals["beta"], vals["gamma"], vals["alpha_u"])
+    return Params(*(vals[k] for k in PARAMETERS))
 
 
 def initial_state(u: dict, particles, initial: dict):
@@ -612,6 +613,10 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
     if "alpha_u" in fit and sc.physics.conductivity is None:
         raise ValueError("alpha_u acts only with a conductivity: set conductivity=price2008 "
                          "(or velocity) to fit it")
+    for k in ("alpha_min", "sigma"):
+        if k in fit and sc.physics.viscosity_switch != "mm97":
+            raise ValueError(f"{k} acts only with the Morris & Monaghan switch: set "
+                             f"viscosity_switch=mm97 to fit it")
     initial_fit = tuple(k for k in fit if k not in PARAMETERS)
     start = {k: float(guess.get(k, sc.values[k])) for k in initial_fit}
     physics = replace(sc.physics, precision=precision)
@@ -805,7 +810,8 @@ def _checked_run(scene, scene_kw, run_kw, values, precision, out_dir):
         return api.run(scene, precision=precision, out=out_dir, **kw,
                        gamma=values["gamma"], **run_kw)
     params = Params.create(float(sc.params.alpha), float(sc.params.beta), values["gamma"],
-                           float(sc.params.alpha_u))
+                           float(sc.params.alpha_u), float(sc.params.alpha_min),
+                           float(sc.params.sigma))
     return api.run(replace(sc, params=params), precision=precision, out=out_dir, **run_kw)
 
 

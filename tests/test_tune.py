@@ -43,8 +43,8 @@ def test_norm_loss_against_numpy():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
-def _setup(n=40, t_end=0.05, loss="l1:rho"):
-    sc = make_scene("sod", n=n, t_end=t_end)
+def _setup(n=40, t_end=0.05, loss="l1:rho", **scene_kw):
+    sc = make_scene("sod", n=n, t_end=t_end, **scene_kw)
     spec = tuning.parse_loss(loss, None, t_end)
     particles, search, nbrs = driver.prepare(sc.particles, sc.params, sc.physics)
     return sc, spec, particles, search, nbrs
@@ -70,14 +70,16 @@ def test_loss_is_the_run_metric_at_the_same_step():
     assert v2 == pytest.approx(2 * l1["rho"] + 0.5 * l1["v"], rel=1e-9)
 
 
-def _fd_check(steps, n=40, t_end=0.1, rtol=1e-6):
-    """alpha, beta, gamma and an initial-state component (the left pressure, which sets
-    the left particles' internal energy)."""
-    sc, spec, particles, search, nbrs = _setup(n, t_end, "l2:rho=1,v=1,P=1")
+def _fd_check(steps, n=40, t_end=0.1, rtol=1e-6, names=("alpha", "beta", "gamma"),
+              p_left=True, **scene_kw):
+    """``names`` of the Params and an initial-state component (the left pressure, which
+    sets the left particles' internal energy)."""
+    sc, spec, particles, search, nbrs = _setup(n, t_end, "l2:rho=1,v=1,P=1", **scene_kw)
     fn = tuning.make_loss(sc, particles, search, nbrs, sc.params, spec,
                           tuning.ExactTarget(sc, spec.times), t_end / steps)
-    u0 = tuning.from_params(sc.params, ("alpha", "beta", "gamma"))
-    u0["p_left"] = tuning.unconstrained(0.9)
+    u0 = tuning.from_params(sc.params, names)
+    if p_left:
+        u0["p_left"] = tuning.unconstrained(0.9)
     grad = jax.jit(jax.grad(lambda u: fn(u)[0]))(u0)
     value = jax.jit(lambda u: fn(u)[0])
     # forward mode (one tangent per value) gives the same gradient and value
@@ -98,6 +100,15 @@ def test_tuning_gradient_matches_finite_differences():
     """d(loss)/d(alpha, beta, gamma, p_left) against central differences (float64, 300
     fixed steps of Sod through the shock's formation, the target's slope included)."""
     _fd_check(300, rtol=2e-6)
+
+
+def test_gradients_of_the_options_constants_match_finite_differences():
+    """The conductivity's alpha_u and the mm97 switch's alpha_min and sigma (its per-particle
+    alpha is state carried through the scan), 300 fixed steps of Sod. (alpha_min's
+    derivative met central differences to 3.2e-6, hence 5e-6 here; forward and reverse mode
+    agree to 1e-9.)"""
+    _fd_check(300, rtol=5e-6, names=("alpha", "alpha_u", "alpha_min", "sigma"),
+              p_left=False, conductivity="price2008", viscosity_switch="mm97")
 
 
 @pytest.mark.slow
@@ -176,7 +187,9 @@ def test_tune_errors_come_before_anything_compiles(tmp_path, monkeypatch):
              (dict(loss="l1:mass"), "loss field"),
              (dict(times="0.5"), "outside"),
              (dict(target=tmp_path / "none.h5"), "does not exist"),
-             (dict(fit="p_middle"), "choose from alpha, beta, gamma, alpha_u, p_left, p_right"),
+             (dict(fit="p_middle"), "choose from alpha, beta, gamma, alpha_u, alpha_min, sigma, "
+                                       "p_left, p_right"),
+             (dict(fit="sigma"), "sigma acts only with the Morris & Monaghan switch"),
              (dict(fit="alpha,alpha_u"), "alpha_u acts only with a conductivity"),
              (dict(fit="alpha", guess={"p_left": 0.5}), "fit does not name"),
              (dict(fit="p_left", guess={"p_left": -1.0}), "> 0"),

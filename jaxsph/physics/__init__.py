@@ -6,7 +6,7 @@ neighbour slots ``[n, K]`` (see :class:`jaxsph.neighbors.Pairs`).
 
 from .density import DensityResult, compute_density, solve_smoothing_length
 from .eos import pressure_and_sound_speed
-from .forces import Derivatives, calcforce
+from .forces import Derivatives, calcforce, morris_monaghan
 from .timestep import courant_dt
 from .viscosity import monaghan_pi
 
@@ -17,6 +17,7 @@ __all__ = [
     "compute_density",
     "courant_dt",
     "monaghan_pi",
+    "morris_monaghan",
     "pressure_and_sound_speed",
     "solve_smoothing_length",
 ]

@@ -47,7 +47,7 @@ from ..pairs import PairBlock, make_pairs
 from ..state import Params, Physics
 from .density import compute_density
 from .eos import pressure_and_sound_speed
-from .timestep import courant_dt
+from .timestep import beta_over_alpha, courant_dt
 from .viscosity import monaghan_pi
 
 
@@ -62,6 +62,7 @@ class Derivatives(eqx.Module):
         dt_limiter: scalar int, the particle that sets ``dt``.
         h_residual: scalar, max relative residual of the h solve.
         overflow: int32 overflow bits of the pair blocks (``GHOSTS_FULL``), 0 when clean.
+        dalpha_dt: ``[n]`` d alpha_a/dt of the mm97 switch, or None without it.
     """
 
     accel: Array
@@ -75,6 +76,7 @@ class Derivatives(eqx.Module):
     dt_limiter: Array
     h_residual: Array
     overflow: Array
+    dalpha_dt: Array | None = None
 
 
 def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array,
@@ -167,14 +169,21 @@ def conductivity_signal(vr: Array, r: Array, dP: Array, rho_bar: Array,
     return jnp.where(ok, -vr / jnp.where(ok, r, 1.0), 0.0)
 
 
+def morris_monaghan(alpha: Array, div: Array, c: Array, h: Array, params: Params) -> Array:
+    """Morris & Monaghan (1997): ``d alpha_a/dt = -(alpha_a - alpha_min) sigma c_a / h_a +
+    max(-div v_a, 0) (alpha_max - alpha_a)``, with ``alpha_max = params.alpha``."""
+    decay = (alpha - params.alpha_min) * params.sigma * c / h
+    return -decay + jnp.maximum(-div, 0.0) * (params.alpha - alpha)
+
+
 def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Array,
                  P: Array, c: Array, omega: Array, params: Params, physics: Physics,
                  switch: Array | None = None, iad: tuple | None = None,
-                 energy: Array | None = None):
+                 energy: Array | None = None, alpha: Array | None = None):
     """Per-row (accel, de/dt, max |mu|) of one pair block (SPEC.md sections 3-6, and the
     conductivity of section 10 from ``energy`` [n] where ``physics.conductivity`` is set);
     ``iad`` is ``(C, ok)`` of :func:`iad_matrix` when the pressure terms take the integral
-    gradients."""
+    gradients; ``alpha`` [n] is the mm97 switch's per-particle alpha."""
     kernel, dim = physics.kernel_obj, physics.dim
     j = blk.idx
     row = blk.gather_rows
@@ -194,6 +203,8 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
         cols += [rho]
     if conduct:
         cols += [P, energy]
+    if alpha is not None:
+        cols += [alpha]
     gathered = jnp.concatenate([jnp.stack(cols, axis=-1), velocity], axis=-1)[j]
     h_j, pa_j = gathered[..., 0], gathered[..., 1]
     at = 2
@@ -206,6 +217,9 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
         at += 1
     if conduct:
         P_j, e_j = gathered[..., at], gathered[..., at + 1]
+        at += 2
+    if alpha is not None:
+        alpha_j = gathered[..., at]
     v_j = gathered[..., len(cols):]
     if blk.flip is not None:
         v_j = v_j * blk.flip[:, None, :]
@@ -240,7 +254,12 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
         with jax.named_scope("viscosity"):
             h_bar = 0.5 * (h_row[:, None] + h_j)
             c_bar = 0.5 * (row(c)[:, None] + c_j)
-            pi, mu = monaghan_pi(vr, blk.r, c_bar, rho_bar, h_bar, params)
+            if alpha is None:
+                pi, mu = monaghan_pi(vr, blk.r, c_bar, rho_bar, h_bar, params)
+            else:
+                alpha_ab = 0.5 * (row(alpha)[:, None] + alpha_j)
+                pi, mu = monaghan_pi(vr, blk.r, c_bar, rho_bar, h_bar, params, alpha_ab,
+                                     beta_over_alpha(params) * alpha_ab)
             if switch is not None:
                 pi = pi * 0.5 * (row(switch)[:, None] + switch[j])
             pi = jnp.where(blk.mask, pi, 0.0)
@@ -266,7 +285,7 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
 
 def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Array,
               h: Array, nbrs: NeighborList, params: Params, physics: Physics,
-              search: NeighborSearch) -> Derivatives:
+              search: NeighborSearch, alpha: Array | None = None) -> Derivatives:
     """Accelerations and de/dt for one state.
 
     Args:
@@ -275,6 +294,7 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         nbrs: the neighbour list (valid at ``position``; see ``NeighborSearch.update``).
         params: differentiable alpha, beta, gamma. physics: static choices.
         search: the list's static description (boundaries, ghost buffer sizes).
+        alpha: ``[n]`` the per-particle alpha of the mm97 switch (required with it).
     """
     blocks, overflow = jax.named_call(make_pairs, name="pairs")(position, nbrs, search)
     dens = jax.named_call(compute_density, name="density")(blocks, mass, h, physics)
@@ -285,6 +305,16 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         with jax.named_scope("viscosity_switch"):
             div, curl = velocity_gradient(blocks, velocity, mass, h, rho, physics)
             switch = balsara(div, curl, c, h)
+    dalpha = None
+    if physics.viscosity_switch == "mm97":
+        if alpha is None:
+            raise ValueError("viscosity_switch 'mm97' needs the particles' alpha (Particles."
+                             "alpha; bootstrap sets it)")
+        with jax.named_scope("viscosity_switch"):
+            div, _ = velocity_gradient(blocks, velocity, mass, h, rho, physics)
+            dalpha = morris_monaghan(alpha, div, c, h, params)
+    else:
+        alpha = None
     iad = None
     if physics.gradient == "iad":
         with jax.named_scope("iad"):
@@ -296,14 +326,14 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         mu_max = jnp.zeros_like(h)
         for blk in blocks:
             a, de, mu = _block_terms(blk, velocity, mass, h, rho, P, c, dens.omega, params,
-                                     physics, switch, iad, internal_energy)
+                                     physics, switch, iad, internal_energy, alpha)
             accel, dedt = blk.scatter_many((accel, dedt), (a, de))
             mu_max = (jnp.maximum(mu_max, mu) if blk.all_rows
                       else mu_max.at[blk.rows].max(mu, mode="drop"))
         return accel, dedt, mu_max
 
     accel, dedt, mu_max = jax.named_call(force_pass, name="forces")()
-    dt, limiter = courant_dt(h, c, mu_max, accel, params, physics)
+    dt, limiter = courant_dt(h, c, mu_max, accel, params, physics, alpha)
     return Derivatives(accel=accel, dedt=dedt, density=rho, pressure=P, sound_speed=c,
                        smoothing_length=h, omega=dens.omega, dt=dt, dt_limiter=limiter,
-                       h_residual=dens.h_residual, overflow=overflow)
+                       h_residual=dens.h_residual, overflow=overflow, dalpha_dt=dalpha)

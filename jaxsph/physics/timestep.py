@@ -9,18 +9,29 @@ from jax import Array
 from ..state import Params, Physics
 
 
+def beta_over_alpha(params: Params) -> Array:
+    """``beta / alpha``, the ratio a per-particle alpha keeps (0 where alpha is 0)."""
+    ok = params.alpha > 0
+    return jnp.where(ok, params.beta / jnp.where(ok, params.alpha, 1.0), 0.0)
+
+
 def courant_dt(h: Array, c: Array, mu_max: Array, accel: Array, params: Params,
-               physics: Physics) -> tuple[Array, Array]:
+               physics: Physics, alpha: Array | None = None) -> tuple[Array, Array]:
     """``(dt, limiter)``: scalar dt = min(Courant, force criterion) and the particle that sets it.
 
     Courant: ``C_cfl min_a h_a / (c_a + 1.2 (alpha c_a + beta max_b |mu_ab|))``;
     force:   ``C_f min_a sqrt(h_a / |a_a|)``. Without viscosity the alpha/beta terms vanish.
+    With a per-particle ``alpha`` [n] (the mm97 switch) each particle's signal takes its own
+    alpha_a and ``beta_a = (beta / alpha) alpha_a``.
     """
     if physics.viscosity is None:
         signal = c
     else:
         with jax.named_scope("viscosity"):
-            signal = c + 1.2 * (params.alpha * c + params.beta * mu_max)
+            if alpha is None:
+                signal = c + 1.2 * (params.alpha * c + params.beta * mu_max)
+            else:
+                signal = c + 1.2 * alpha * (c + beta_over_alpha(params) * mu_max)
     inf = jnp.asarray(jnp.inf, h.dtype)
     # signal == 0 (cold gas at rest) imposes no limit; a NaN signal stays NaN so that the
     # host check sees it instead of the particle silently dropping out of the minimum.

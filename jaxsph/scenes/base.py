@@ -20,7 +20,7 @@ from ..state import Params, Particles, Physics
 PHYSICS_OPTIONS = ("kernel", "formulation", "adaptive_h", "eta_h", "h_iterations", "h_tol",
                    "viscosity", "viscosity_switch", "gradient", "conductivity", "eos",
                    "cfl", "force_cfl")
-PARAM_OPTIONS = ("alpha", "beta", "alpha_u")
+PARAM_OPTIONS = ("alpha", "beta", "alpha_u", "alpha_min", "sigma")
 # Options that accept "none" to switch a term off.
 NULLABLE = ("viscosity", "viscosity_switch", "conductivity")
 
@@ -158,7 +158,8 @@ def scene_parameters(name: str) -> dict[str, Any]:
     """All parameters that scene ``name`` accepts, with defaults (scene, physics, params)."""
     spec = get_spec(name)
     out = dict(spec.defaults)
-    out.update({"alpha": 1.0, "beta": 2.0, "alpha_u": 1.0} | spec.param_defaults)
+    out.update({"alpha": 1.0, "beta": 2.0, "alpha_u": 1.0, "alpha_min": 0.1, "sigma": 0.1}
+               | spec.param_defaults)
     for k, v in (_physics_defaults() | spec.physics_defaults).items():
         out.setdefault(k, v)
     return out
@@ -207,7 +208,9 @@ def make_scene(name: str, **overrides: Any) -> Scene:
     params = Params.create(alpha=params_kw.get("alpha", float(scene.params.alpha)),
                            beta=params_kw.get("beta", float(scene.params.beta)),
                            gamma=float(scene.params.gamma),
-                           alpha_u=params_kw.get("alpha_u", float(scene.params.alpha_u)))
+                           alpha_u=params_kw.get("alpha_u", float(scene.params.alpha_u)),
+                           alpha_min=params_kw.get("alpha_min", float(scene.params.alpha_min)),
+                           sigma=params_kw.get("sigma", float(scene.params.sigma)))
     values = dict(scene.values)
     values.update(physics_kw)
     values.update(params_kw)
