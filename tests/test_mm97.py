@@ -61,9 +61,13 @@ def test_alpha_rate_in_a_uniform_compression():
                   jnp.asarray(m), jnp.asarray(h), nbrs, params, physics, search)
 
 
-def test_sod_switch_holds_alpha_at_the_shock_only():
-    res = jaxsph.run("sod", n=360, viscosity_switch="mm97")
+def test_sod_switch_holds_alpha_at_the_shock_only(tmp_path):
+    import h5py
+
+    res = jaxsph.run("sod", n=360, viscosity_switch="mm97", out=tmp_path)
     f = res.frames[-1]
+    with h5py.File(tmp_path / "final.h5") as h5:
+        np.testing.assert_array_equal(h5["alpha"][:], f["alpha"])
     x, alpha = np.asarray(f["position"])[:, 0], np.asarray(f["alpha"])
     shock = 0.3504  # the exact shock position at t = 0.2
     at_shock = alpha[np.abs(x - shock) < 0.02]
