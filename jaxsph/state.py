@@ -3,7 +3,8 @@
 Three kinds of data flow through the engine (DESIGN.md):
 
 - :class:`Particles`: the per-particle state, a pytree of arrays.
-- :class:`Params`: the differentiable numbers (alpha, beta, gamma, alpha_u), a pytree of
+- :class:`Params`: the differentiable numbers (alpha, beta, gamma and the options'
+  constants), a pytree of
   scalars. They are traced arguments, never constants baked into compiled code, so
   ``jax.grad`` with respect to them is a supported use.
 - :class:`Physics`: the static, hashable choices (dimension, box, kernel,
@@ -92,8 +93,10 @@ class Params(eqx.Module):
                                                          alpha_min, sigma)))
 
     def astype(self, dtype) -> Params:
-        return Params(*(jnp.asarray(x, dtype) for x in (
-            self.alpha, self.beta, self.gamma, self.alpha_u, self.alpha_min, self.sigma)))
+        return Params(*(jnp.asarray(getattr(self, k), dtype) for k in PARAM_NAMES))
+
+
+PARAM_NAMES = tuple(f.name for f in dataclasses.fields(Params))  # in field order
 
 
 @dataclass(frozen=True)
@@ -267,7 +270,7 @@ def validate_particles(p: Particles, physics: Physics, where: str = "particles")
 
 def validate_params(params: Params) -> None:
     """Host-side checks of the differentiable parameters (concrete values only)."""
-    for name in ("alpha", "beta", "gamma", "alpha_u", "alpha_min", "sigma"):
+    for name in PARAM_NAMES:
         v = np.asarray(getattr(params, name))
         if v.shape != ():
             raise ValueError(f"params.{name} must be a scalar, got shape {v.shape}")

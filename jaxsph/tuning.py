@@ -69,11 +69,11 @@ from .metrics import profile_of
 from .neighbors import NeighborSettings, allocate, make_space
 from .pairs import safe_norm
 from .scenes import SCENES, Scene, make_scene
-from .state import Params, Physics
+from .state import PARAM_NAMES, Params, Physics
 
 FIELDS = ("rho", "v", "P", "e")
 NORMS = ("l1", "l2")
-PARAMETERS = ("alpha", "beta", "gamma", "alpha_u", "alpha_min", "sigma")
+PARAMETERS = PARAM_NAMES
 OPTIMIZERS = ("adam", "lbfgs")
 RECOVER = NEIGHBOR_OVERFLOW | H_BEYOND_LIST | H_NOT_CONVERGED  # re-allocate and run again
 
@@ -809,9 +809,7 @@ def _checked_run(scene, scene_kw, run_kw, values, precision, out_dir):
     if "gamma" in sc.values:  # the scene builds with its gamma (energies from pressures)
         return api.run(scene, precision=precision, out=out_dir, **kw,
                        gamma=values["gamma"], **run_kw)
-    params = Params.create(float(sc.params.alpha), float(sc.params.beta), values["gamma"],
-                           float(sc.params.alpha_u), float(sc.params.alpha_min),
-                           float(sc.params.sigma))
+    params = replace(sc.params, gamma=jnp.asarray(values["gamma"], sc.params.gamma.dtype))
     return api.run(replace(sc, params=params), precision=precision, out=out_dir, **run_kw)
 
 

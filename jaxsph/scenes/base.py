@@ -158,8 +158,8 @@ def scene_parameters(name: str) -> dict[str, Any]:
     """All parameters that scene ``name`` accepts, with defaults (scene, physics, params)."""
     spec = get_spec(name)
     out = dict(spec.defaults)
-    out.update({"alpha": 1.0, "beta": 2.0, "alpha_u": 1.0, "alpha_min": 0.1, "sigma": 0.1}
-               | spec.param_defaults)
+    defaults = Params.create()
+    out.update({k: float(getattr(defaults, k)) for k in PARAM_OPTIONS} | spec.param_defaults)
     for k, v in (_physics_defaults() | spec.physics_defaults).items():
         out.setdefault(k, v)
     return out
@@ -205,12 +205,9 @@ def make_scene(name: str, **overrides: Any) -> Scene:
             scene_kw[key] = value
     scene = spec.builder(**scene_kw, physics_options=physics_kw)
     physics = scene.physics
-    params = Params.create(alpha=params_kw.get("alpha", float(scene.params.alpha)),
-                           beta=params_kw.get("beta", float(scene.params.beta)),
-                           gamma=float(scene.params.gamma),
-                           alpha_u=params_kw.get("alpha_u", float(scene.params.alpha_u)),
-                           alpha_min=params_kw.get("alpha_min", float(scene.params.alpha_min)),
-                           sigma=params_kw.get("sigma", float(scene.params.sigma)))
+    params = Params.create(gamma=float(scene.params.gamma),
+                           **{k: params_kw.get(k, float(getattr(scene.params, k)))
+                              for k in PARAM_OPTIONS})
     values = dict(scene.values)
     values.update(physics_kw)
     values.update(params_kw)
