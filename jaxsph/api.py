@@ -126,8 +126,55 @@ def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
     }
     if note:
         out["note"] = note
+    out["warnings"] = precision_warnings(out["conservation"], stats.steps, precision, frames)
     if scene.metrics is not None:
         out["metrics"] = scene.metrics([_to_physical(f, scene.origin) for f in frames])
+    return out
+
+
+EPS32 = float(np.finfo(np.float32).eps)
+ENERGY_WARNING = 1e-3  # a total energy change beyond this is reported in any precision
+
+
+def precision_warnings(cons: dict, steps: int, precision: str, frames: list[dict]) -> list:
+    """What the run can tell about its own trustworthiness (the summary's ``warnings``):
+
+    - the total energy changed by more than :data:`ENERGY_WARNING` (any precision);
+    - float32: the energy error is at float32's round-off floor, ``sqrt(steps) * eps32``,
+      so that a smaller step would not lower it (the figure is no longer the scheme's);
+    - float32: the thermal energy is below ``eps32`` of the total somewhere in the run,
+      so heat changes smaller than float32 resolves in the total cannot be checked;
+    - float32: a time step below 1e3 ulps of the time (the clock loses digits).
+    """
+    out = []
+    de = cons["energy"]["max_relative_change"]
+    if de > ENERGY_WARNING:
+        out.append(f"the total energy changed by {de:.2e} of its initial value, more than "
+                   f"{ENERGY_WARNING:g}: the run is not trustworthy past that point")
+    if precision != "f32":
+        return out
+    floor = np.sqrt(max(steps, 1)) * EPS32
+    if 0 < steps and de <= floor:
+        out.append(f"float32: the energy error {de:.2e} is at float32's round-off floor "
+                   f"(sqrt({steps} steps) * {EPS32:.1e} = {floor:.1e}); a smaller step "
+                   f"will not lower it; run in f64 for the scheme's own figure")
+    shares = []
+    for f in frames:
+        m = np.asarray(f["mass"])
+        thermal = float(np.sum(m * np.asarray(f["internal_energy"])))
+        kinetic = 0.5 * float(np.sum(m[:, None] * np.asarray(f["velocity"]) ** 2))
+        shares.append(thermal / max(thermal + kinetic, 1e-300))
+    if shares and min(shares) < EPS32:
+        out.append(f"float32: the thermal energy falls to {min(shares):.1e} of the total, "
+                   f"below float32's resolution of it ({EPS32:.1e}): heating and cooling "
+                   f"cannot be checked against the total energy; run in f64")
+    times = [f["time"] for f in frames]
+    if len(times) > 1 and steps > 0:
+        dt = (times[-1] - times[0]) / steps
+        ulp = float(np.spacing(np.float32(max(abs(times[-1]), 1e-30))))
+        if dt < 1e3 * ulp:
+            out.append(f"float32: the mean time step {dt:.2e} is below 1e3 ulps of the time "
+                       f"({ulp:.1e}): the clock loses digits; run in f64")
     return out
 
 

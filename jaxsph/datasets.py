@@ -55,6 +55,7 @@ import numpy as np
 from .api import RUN_OPTIONS, _split_options, neighbor_settings, run_numbers
 from .batch import ensemble_neighbors, run_batch
 from .ensemble_api import member_scenes
+from .io.hdf5 import check_finite
 from .scenes import SCENES
 
 PARTS = ".parts"
@@ -310,6 +311,9 @@ def _part_ok(path: Path, key: str) -> bool:
 
 
 def _write_part(path: Path, frames: list[dict], values: dict, key: str, box, periodic):
+    for fr in frames:
+        check_finite(fr, path)
+
     def write(f):
         pos = np.stack([fr["position"] for fr in frames])
         f.create_dataset("position", data=box_positions(pos, box, periodic))

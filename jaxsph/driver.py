@@ -18,6 +18,10 @@ WALL_CROSSED       fatal: "penetration" (a particle went through a reflecting wa
 DT_COLLAPSE        fatal: "dt_collapse"
 =================  =========================================================================
 
+Recoverable trouble that persists past ``max_retries`` is fatal too: "unstable" where the
+retries met it at different steps (round-off being amplified), "neighbors" or "h_solve"
+where they met it at the same one.
+
 Inside a chunk the state freezes at the first step that raises a bit, so nothing computed
 before it is lost. Recoverable trouble is handled first: a truncated list can itself cause
 the other flags.
@@ -211,7 +215,10 @@ def _more_iterations(ctx, status, detail):
     if ctx["stats"].h_iteration_raises >= ctx["max_h_raises"]:
         raise _Fatal("h_solve", f"the smoothing-length solve did not reach h_tol = "
                      f"{physics.h_tolerance:g} even with {physics.h_iterations} Newton "
-                     f"iterations")
+                     f"iterations (the particles are disordered: a step past the stable "
+                     f"limit, here cfl = {physics.cfl:g} and force_cfl = "
+                     f"{physics.force_cfl:g}, or a growing instability; the README's "
+                     f"stability map lists both)")
     ctx["physics"] = physics.replace(h_iterations=physics.h_iterations + 2)
     ctx["stats"].h_iteration_raises += 1
 
@@ -390,6 +397,10 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         return observers[key](state, nbrs, params)
 
     def fail(cause, message, step, particle, last_good):
+        if physics.precision == "f32" and cause not in ("max_steps", "stalled"):
+            message += ("; float32: its round-off seeds growing modes at 1e-7 rather "
+                        "than 1e-16, and the stability map found long float32 runs stop "
+                        "sooner than float64: rerun in f64 to tell the two apart")
         return SimulationError(message, cause=cause, step=step, particle=particle,
                                last_good=last_good, frames=frames)
 
@@ -449,6 +460,17 @@ def _advance(state, params, ctx, stats, get_chunk, t_end_arr, dt_min_arr, max_st
         retries += 1
         stats.retried_chunks += 1
         if retries > max_retries:
+            steps = [s for s, _, _ in stats.recovered_at[-max_retries:]]
+            if max(steps) != min(steps):
+                # A deterministic run re-run from the same start meets its trouble at the
+                # same step; here each retry (a differently sized list, so a different
+                # summation order) met it elsewhere: round-off is being amplified.
+                raise fail("unstable", f"the flow is unstable: {max_retries} retries of "
+                           f"one chunk each met recoverable trouble (status {status}) at "
+                           f"a different step, from {min(steps)} to {max(steps)}, so "
+                           f"round-off differences grow (a time step past the stable "
+                           f"limit or a growing mode; see the README's stability map)",
+                           bad_step, bad_particle, new_state)
             raise fail("neighbors" if status & ~H_NOT_CONVERGED else "h_solve",
                        f"recoverable trouble (status {status}) persisted after "
                        f"{max_retries} retries at step {bad_step}", bad_step,

@@ -1,5 +1,6 @@
 """Invariants of SPEC.md section 9: momentum, energy, rest, permutation."""
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -104,3 +105,97 @@ def test_permuting_particles_gives_the_same_result():
                                    err_msg=field)
     np.testing.assert_allclose(np.asarray(b.derivs.density), np.asarray(a.derivs.density)[perm],
                                rtol=1e-11)
+
+
+@pytest.mark.slow
+def test_sedov_3d_conserves_energy_to_2e4_and_momentum_to_round_off():
+    # 16^3, the blast's energy in the central particles. The energy error falls as dt^2
+    # (measured 1.4e-3 at the default C_cfl = 0.3, 3.9e-4 at 0.15), so the bound holds at
+    # C_cfl = 0.1, the step trusted codes use for this check.
+    res = jaxsph.run("sedov", dim=3, n=16, cfl=0.1, force_cfl=0.25 / 3)
+    cons = res.summary["conservation"]
+    assert res.summary["steps"] > 100
+    assert cons["energy"]["max_relative_change"] < 2e-4, cons["energy"]
+    assert cons["momentum"]["relative_change"] < 1e-14, cons["momentum"]
+    # The blast did expand: the shock left the centre.
+    f = res.frames[-1]
+    r = np.linalg.norm(f["position"], axis=1)
+    assert r[np.argmax(f["density"])] > 0.15
+
+
+@pytest.mark.parametrize("dim,n", [(1, 32), (2, 12), (3, 8)])
+def test_uniform_flow_gives_exactly_zero_force_and_heating(dim, n):
+    """A lattice moving as a whole: the accelerations are those at rest bit for bit (pairs
+    see v_ab = 0 exactly), de/dt is exactly zero, and both are zero to round-off."""
+    scene = jaxsph.make_scene("uniform", dim=dim, n=n)
+    p, search, nbrs = jaxsph.prepare(scene.particles, scene.params, scene.physics)
+    rest = jaxsph.bootstrap(p, nbrs, scene.params, scene.physics, search)
+    v = jnp.broadcast_to(jnp.asarray([0.7, -1.3, 2.1][:dim]), p.velocity.shape)
+    moving = jaxsph.bootstrap(eqx.tree_at(lambda q: q.velocity, p, v), nbrs, scene.params,
+                              scene.physics, search)
+    np.testing.assert_array_equal(np.asarray(moving.derivs.accel),
+                                  np.asarray(rest.derivs.accel))
+    np.testing.assert_array_equal(np.asarray(moving.derivs.dedt), 0.0)
+    scale = float(jnp.max(rest.derivs.pressure / (rest.derivs.density
+                                                  * p.smoothing_length)))
+    assert float(jnp.max(jnp.abs(moving.derivs.accel))) <= 1e-14 * scale
+
+
+def _lattice_derivatives(dim, n, rows=None):
+    """SPH a, div v and de/dt on a periodic lattice with smooth fields, and their analytic
+    values: e = 1 + A sin(kx) prod cos(k x_i) (uniform rho, so P = (gamma-1) rho e),
+    v_i = V sin(k x_i); a = -grad P / rho, div v = V k sum cos(k x_i), de/dt = -P/rho div v.
+    ``rows``: lattice sites across (x_2, x_3) for a slab, where the fields vary along x only."""
+    from jaxsph.pairs import make_pairs
+    from jaxsph.physics.density import compute_density
+    from jaxsph.physics.forces import calcforce, velocity_gradient
+
+    dx = 1.0 / n
+    counts = [n] + [rows or n] * (dim - 1)
+    axes = [(np.arange(c) + 0.5) * dx for c in counts]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim)
+    k, amp, vamp, gamma = 2 * np.pi, 0.01, 0.01, 1.4
+    across = range(1, dim) if rows is None else ()
+    shape = np.prod([np.cos(k * x[:, i]) for i in across], axis=0) if across else 1.0
+    e = 1.0 + amp * np.sin(k * x[:, 0]) * shape
+    vel = np.zeros_like(x)
+    for i in range(dim if rows is None else 1):
+        vel[:, i] = vamp * np.sin(k * x[:, i])
+    physics = jaxsph.Physics(dim=dim, box=tuple(c * dx for c in counts), viscosity=None)
+    h = np.full(len(x), physics.eta_h * dx)
+    m = np.full(len(x), dx ** dim)
+    params = jaxsph.Params.create(gamma=gamma)
+    p = jaxsph.Particles(jnp.asarray(x), jnp.asarray(vel), jnp.asarray(e), jnp.asarray(m),
+                         jnp.asarray(h))
+    _, search, nbrs = jaxsph.prepare(p, params, physics)
+    d = calcforce(p.position, p.velocity, p.internal_energy, p.mass, p.smoothing_length,
+                  nbrs, params, physics, search)
+    blocks, _ = make_pairs(p.position, nbrs, search)
+    dens = compute_density(blocks, p.mass, d.smoothing_length, physics)
+    div, _ = velocity_gradient(blocks, p.velocity, p.mass, dens.smoothing_length,
+                               dens.density, physics, dens.omega)
+    rho = float(np.mean(d.density))
+    assert np.std(np.asarray(d.density)) < 1e-12 * rho  # a lattice: uniform density
+    grad_p = np.zeros_like(x)
+    grad_p[:, 0] = (gamma - 1) * rho * amp * k * np.cos(k * x[:, 0]) * shape
+    for i in across:
+        rest = np.prod([np.cos(k * x[:, j]) for j in across if j != i], axis=0) \
+            if dim > 2 else 1.0
+        grad_p[:, i] = -(gamma - 1) * rho * amp * k * np.sin(k * x[:, 0]) \
+            * np.sin(k * x[:, i]) * rest
+    div_exact = vamp * k * np.sum(np.cos(k * x[:, :(dim if rows is None else 1)]), axis=1)
+    pressure = (gamma - 1) * rho * e
+
+    def rel(ours, exact):
+        return float(np.max(np.abs(np.asarray(ours) - exact)) / np.max(np.abs(exact)))
+
+    return {"accel": rel(d.accel, -grad_p / rho), "div v": rel(div, div_exact),
+            "de/dt": rel(d.dedt, -pressure / rho * div_exact)}
+
+
+@pytest.mark.parametrize("dim,n,rows", [(1, 128, None), (2, 192, None), (3, 128, 8)])
+def test_lattice_derivatives_match_the_analytic_fields(dim, n, rows):
+    # The default physics (M4, h = 1.2 dx, grad-h); one wavelength across the box, so the
+    # kernel's smoothing error (k h)^2 / 6 is ~5e-4 at these resolutions.
+    errors = _lattice_derivatives(dim, n, rows)
+    assert max(errors.values()) < 1e-3, errors

@@ -17,9 +17,28 @@ FIELDS = ("position", "velocity", "density", "pressure", "internal_energy", "mas
           "smoothing_length")
 
 
+def check_finite(frame: dict, path) -> None:
+    """ValueError naming the field and the first particle if a frame to be written holds a
+    non-finite number: no file of the project ever does."""
+    for name in (*FIELDS, "alpha"):
+        if name not in frame:
+            continue
+        data = np.asarray(frame[name])
+        bad = ~np.isfinite(data)
+        if bad.any():
+            first = int(np.argwhere(bad)[0][0])
+            raise ValueError(f"refusing to write {path}: {name} holds {int(bad.sum())} "
+                             f"non-finite values (the first at particle {first}) at step "
+                             f"{frame.get('step')}")
+    if not np.isfinite(float(frame["time"])):
+        raise ValueError(f"refusing to write {path}: the time is {frame['time']}")
+
+
 def write_snapshot(path: str | Path, frame: dict, *, box, origin, gamma: float) -> Path:
-    """Write one frame (a dict from :func:`jaxsph.integrate.frame_of`, box frame)."""
+    """Write one frame (a dict from :func:`jaxsph.integrate.frame_of`, box frame); a frame
+    with a non-finite value is refused (:func:`check_finite`)."""
     path = Path(path)
+    check_finite(frame, path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     with h5py.File(tmp, "w") as f:
@@ -60,6 +79,8 @@ def write_ensemble(path: str | Path, frames: list[dict], *, box, origin,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
+    for fr in frames:
+        check_finite(fr, path)
     with h5py.File(tmp, "w") as f:
         for name in FIELDS:
             data = np.stack([np.asarray(fr[name]) for fr in frames])
@@ -104,6 +125,7 @@ class FrameWriter:
         self.count = 0
 
     def __call__(self, frame: dict) -> None:
+        check_finite(frame, self.path)
         f = self.file
         if self.count == 0:
             f.attrs["dim"] = int(np.asarray(frame["position"]).shape[1])

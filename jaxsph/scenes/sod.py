@@ -18,10 +18,13 @@ The reference is the exact superposition of the Riemann problems of every interf
 L1 errors are taken over ``[-0.45, 0.45]``.
 
 Masses: each side gets the spacing ``0.5 / n_side`` and the mass that makes its SPH density
-exactly the requested one (divided by :func:`lattice_density_factor`). Where ``n`` splits
-exactly in the density ratio the two masses are equal, the usual set-up; otherwise the
-nearest split is kept and the masses differ by the ratio of the rounding, which is
-reported in the scene values (``mass_ratio``).
+exactly the requested one (divided by :func:`lattice_density_factor`). With
+``spacing="equal_mass"`` (default) ``n`` splits in the density ratio, so the two masses are
+equal where it splits exactly, the usual set-up; otherwise the nearest split is kept and the
+masses differ by the ratio of the rounding, which is reported in the scene values
+(``mass_ratio``). With ``spacing="equal_spacing"`` each side gets ``n / 2`` particles and
+the masses differ by the density ratio: the set-up for large density ratios (1e3 and more),
+where equal masses would leave the light side a handful of particles.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from .base import Scene, SceneSpec, lattice_density_factor, register
 
 REGION = (-0.45, 0.45)
 BOUNDARIES = ("mirror", "walls", "open")
+SPACINGS = ("equal_mass", "equal_spacing")
 
 
 def _check_state(side: str, rho: float, v: float, p: float) -> RiemannState:
@@ -52,12 +56,16 @@ def _check_state(side: str, rho: float, v: float, p: float) -> RiemannState:
     return VACUUM if rho == 0 else RiemannState(rho, v, p)
 
 
-def split(n: int, rho_left: float, rho_right: float) -> tuple[int, int]:
-    """``(n_left, n_right)``: ``n`` split in proportion to the densities, each >= 1 if gas."""
+def split(n: int, rho_left: float, rho_right: float,
+          spacing: str = "equal_mass") -> tuple[int, int]:
+    """``(n_left, n_right)``: ``n`` split in proportion to the densities (``equal_mass``)
+    or in halves (``equal_spacing``), each >= 1 if gas."""
     if rho_left == 0:
         return 0, n
     if rho_right == 0:
         return n, 0
+    if spacing == "equal_spacing":
+        return n - n // 2, n // 2
     nr = min(max(round(n * rho_right / (rho_left + rho_right)), 1), n - 1)
     return n - nr, nr
 
@@ -76,7 +84,7 @@ def _interfaces(boundary: str, left: RiemannState, right: RiemannState):
 def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: float = 1.0,
               rho_right: float = 0.125, v_right: float = 0.0, p_right: float = 0.1,
               gamma: float = 1.4, t_end: float = 0.2, boundary: str = "mirror",
-              physics_options: dict | None = None) -> Scene:
+              spacing: str = "equal_mass", physics_options: dict | None = None) -> Scene:
     """A shock tube; see the module docstring for the set-up."""
     left = _check_state("left", rho_left, v_left, p_left)
     right = _check_state("right", rho_right, v_right, p_right)
@@ -93,8 +101,10 @@ def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: 
         raise ValueError(f"n must be an integer >= 20 particles in the tube, got {n}")
     if boundary not in BOUNDARIES:
         raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+    if spacing not in SPACINGS:
+        raise ValueError(f"spacing must be one of {SPACINGS}, got {spacing!r}")
     n = int(n)
-    nl, nr = split(n, rho_left, rho_right)
+    nl, nr = split(n, rho_left, rho_right, spacing)
     interfaces, period = _interfaces(boundary, left, right)
     ref = TubeReference(interfaces, gamma, period)  # validates every interface problem
 
@@ -138,7 +148,7 @@ def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: 
 
     values = dict(n=n, rho_left=rho_left, v_left=v_left, p_left=p_left, rho_right=rho_right,
                   v_right=v_right, p_right=p_right, gamma=gamma, t_end=t_end,
-                  boundary=boundary, n_left=nl, n_right=nr, mass_ratio=mass_ratio)
+                  boundary=boundary, spacing=spacing, n_left=nl, n_right=nr, mass_ratio=mass_ratio)
     return Scene(name="sod", particles=particles, physics=physics,
                  params=Params.create(gamma=gamma), t_end=t_end, origin=origin,
                  reference=reference, region=REGION, valid_until=ref.valid_until,
@@ -169,10 +179,12 @@ SOD = register(SceneSpec(
                 "mirrored periodic box, walls or open ends; exact Riemann reference",
     builder=build_sod,
     defaults=dict(n=720, rho_left=1.0, v_left=0.0, p_left=1.0, rho_right=0.125, v_right=0.0,
-                  p_right=0.1, gamma=1.4, t_end=0.2, boundary="mirror"),
+                  p_right=0.1, gamma=1.4, t_end=0.2, boundary="mirror", spacing="equal_mass"),
     docs=dict(n="particles in the tube [-0.5, 0.5] (>= 20)", rho_left="left density (0: vacuum)",
               v_left="left velocity", p_left="left pressure (0: cold)",
               rho_right="right density (0: vacuum)", v_right="right velocity",
               p_right="right pressure (0: cold)", gamma="adiabatic index", t_end="end time",
-              boundary="mirror (periodic mirrored box), walls or open"),
+              boundary="mirror (periodic mirrored box), walls or open",
+              spacing="equal_mass (n split in the density ratio) or equal_spacing (n/2 a side, "
+                      "masses in the density ratio)"),
 ))
