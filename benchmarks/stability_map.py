@@ -13,8 +13,10 @@ outcome) and prints the table (markdown). Usage::
     python benchmarks/stability_map.py [--n 400] [--precision f64 f32] [--families ...]
                                        [--jobs 2] [--no-remedies] [--redraw]
 
-``--redraw`` prints the tables and draws the figure again from the JSON of the last sweep,
-with the bounds as they now stand, without running anything.
+With ``--families`` the sweep replaces only those families' outcomes in the JSON of the
+last sweep (where there is one). ``--redraw`` prints the tables and draws the figure again
+from the JSON of the last sweep, with the bounds as they now stand, without running
+anything.
 """
 
 from __future__ import annotations
@@ -196,6 +198,17 @@ def main():
             redo = [(o["case"], "f64", args.n, r) for o in outcomes
                     if o["precision"] == "f64" and failed(o, BOUNDS) for r in REMEDIES]
         extra = list(pool.map(_work, redo))
+    saved = RESULTS / "stability_map.json"
+    if args.families is not None and saved.exists():
+        import json
+
+        kept = [o for o in json.loads(saved.read_text())["outcomes"]
+                if o["family"] not in args.families]
+        order = {c.name: k for k, c in enumerate(cases())}
+        outcomes = sorted(kept + outcomes, key=lambda o: (order.get(o["case"], 1e9),
+                                                          o["remedy"] is not None))
+        extra = [o for o in outcomes if o["remedy"] is not None]
+        chosen = None
     report(outcomes, extra, args.precision, chosen)
     path = write_json("stability_map", {"machine": machine(), "n": args.n,
                                         "bounds": BOUNDS, "outcomes": outcomes,

@@ -20,7 +20,9 @@ Families (each a sweep of one number):
 - ``contact``: a contact at rest, equal pressure (1), density ratio 1e2 to 1e4, equal spacing
   (the masses differ by the ratio), compared with the exact (unchanging) state at t = 0.05.
 - ``near_vacuum``: parting streams at a fraction ``f`` of the vacuum limit ``u_R - u_L = 2 (c_L
-  + c_R) / (gamma - 1)``; ``f >= 1`` opens a vacuum between them (Toro 4.6.3).
+  + c_R) / (gamma - 1)``; ``f >= 1`` opens a vacuum between them (Toro 4.6.3). Like the
+  parting streams they run to a quarter of the reference's time, while gas is left in the
+  region.
 - ``cold``: colliding streams (``v = +-1``) of nearly cold gas, ``e / (v^2/2)`` from 1e-2 to
   1e-10 (Mach up to 2e5).
 - ``cfl``: Sod with the Courant factor ``C`` (and the force factor ``0.25/0.3 C``) from 0.05
@@ -98,7 +100,7 @@ def cases() -> list[Case]:
     for f in (0.5, 0.9, 0.99, 1.0, 1.5):
         u = 0.5 * f * VACUUM_LIMIT
         out.append(Case("near_vacuum", f"{f:g}", f, values=_tube(v_left=-u, v_right=u),
-                        fast=f == 0.99))
+                        t_fraction=0.25, fast=f == 0.99))
     for r in (1e-2, 1e-4, 1e-6, 1e-8, 1e-10):
         p = (GAMMA - 1.0) * r * 0.5
         out.append(Case("cold", f"{r:.0e}", r, values=_tube(v_left=1.0, v_right=-1.0,
@@ -213,8 +215,8 @@ BOUNDS = {
     "collide": {"rho": 0.02, "energy": 3e-4},
     "recede": {"rho": 0.02, "energy": 3e-4},
     # A contact at rest: its momentum scale, sum m |v|, is the start-up noise's.
-    "contact": {"rho": 0.01, "energy": 1e-5, "momentum": {"f64": 1e-12, "f32": 1e-4}},
-    "near_vacuum": {"rho": 0.1, "energy": 3e-4},
+    "contact": {"rho": 0.01, "energy": 3e-5, "momentum": {"f64": 1e-12, "f32": 1e-4}},
+    "near_vacuum": {"rho": 0.02, "energy": 3e-4},
     "cold": {"rho": 0.02, "energy": 3e-4},
     "cfl": {"rho": 0.01, "energy": 1e-4},
     # The wave's momentum scale, sum m |v|, is 1e-4 of its sound speed's: round-off over

@@ -94,10 +94,10 @@ def test_nearly_cold_gas_in_float32_warns_that_heat_is_below_its_resolution():
 @pytest.mark.slow
 def test_float32_energy_at_its_round_off_floor_is_reported():
     # Sod at a small Courant factor: f64's energy error falls as dt^2, float32's cannot.
-    small = jaxsph.run("sod", n=N, precision="f32", cfl=0.05, force_cfl=0.04)
+    small = jaxsph.run("sod", n=400, precision="f32", cfl=0.05, force_cfl=0.04)
     floor = [w for w in small.summary["warnings"] if "round-off floor" in w]
     assert floor, small.summary["warnings"]
-    f64 = jaxsph.run("sod", n=N, precision="f64", cfl=0.05, force_cfl=0.04)
+    f64 = jaxsph.run("sod", n=400, precision="f64", cfl=0.05, force_cfl=0.04)
     assert f64.summary["warnings"] == []
     e32 = small.summary["conservation"]["energy"]["max_relative_change"]
     e64 = f64.summary["conservation"]["energy"]["max_relative_change"]
