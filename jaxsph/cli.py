@@ -56,6 +56,8 @@ def print_summary(s: dict) -> None:
           f"momentum {_fmt(c['momentum']['relative_change'])}  "
           f"energy {_fmt(c['energy']['relative_change'])} "
           f"(max over run {_fmt(c['energy']['max_relative_change'])})")
+    for warning in s.get("warnings", []):
+        print(f"warning: {warning}")
     t = s["timings"]
     print(f"wall time: import {t.get('import_s', 0):.2f} s, setup {t['setup_s']:.2f} s "
           f"(allocation, h solve, bootstrap), compile {t['compile_s']:.2f} s, "

@@ -133,3 +133,15 @@ def test_the_long_inviscid_run_at_the_default_courant_factor_stops_as_unstable()
     assert "a different step" in o["message"]
     assert o["finite"]
     assert 5_000 < o["steps"] < 20_000
+
+
+def test_the_command_line_prints_a_runs_warnings(capsys, tmp_path):
+    from jaxsph.cli import main
+
+    # Cold streams in float32: the thermal energy is below float32's resolution of the total.
+    assert main(["run", "sod", "--precision", "f32", "--set", "n=60", "--set", "t_end=0.02",
+                 "--set", "v_left=1", "--set", "v_right=-1", "--set", "rho_right=1",
+                 "--set", "p_left=1e-10", "--set", "p_right=1e-10", "--quiet",
+                 "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "warning: float32: the thermal energy falls to" in out
