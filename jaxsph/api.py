@@ -158,12 +158,7 @@ def precision_warnings(cons: dict, steps: int, precision: str, frames: list[dict
         out.append(f"float32: the energy error {de:.2e} is at float32's round-off floor "
                    f"(sqrt({steps} steps) * {EPS32:.1e} = {floor:.1e}); a smaller step "
                    f"will not lower it; run in f64 for the scheme's own figure")
-    shares = []
-    for f in frames:
-        m = np.asarray(f["mass"])
-        thermal = float(np.sum(m * np.asarray(f["internal_energy"])))
-        kinetic = 0.5 * float(np.sum(m[:, None] * np.asarray(f["velocity"]) ** 2))
-        shares.append(thermal / max(thermal + kinetic, 1e-300))
+    shares = [t["thermal"] / max(t["energy"], 1e-300) for t in map(totals, frames)]
     if shares and min(shares) < EPS32:
         out.append(f"float32: the thermal energy falls to {min(shares):.1e} of the total, "
                    f"below float32's resolution of it ({EPS32:.1e}): heating and cooling "

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .driver import SimulationError
+from .io.hdf5 import check_finite
 from .scenes import make_scene
 
 GAMMA = 1.4
@@ -149,18 +150,18 @@ def run_case(case: Case, precision: str = "f64", n: int = 400, **options) -> dic
     saved frames), ``momentum`` (relative to the largest sum of m |v|), ``finite`` (every
     saved frame is finite), ``warnings`` (the run's own) and ``wall_s``.
     """
-    from .api import run
+    from .api import _split_options, run
 
     values = dict(case.values) | options
     if case.scene == "sod":
         values.setdefault("n", n)
-    scene_keys = {k: v for k, v in values.items() if k not in _RUN_AND_PHYSICS}
+    _, scene_keys = _split_options(dict(values))
     scene = make_scene(case.scene, **scene_keys)
     t_end = case.t_end
     if t_end is None and case.scene == "sod":
         t_end = min(scene.t_end, case.t_fraction * scene.valid_until)
     out = {"case": case.name, "family": case.family, "label": case.label, "x": case.x,
-           "precision": precision, "options": {k: v for k, v in options.items()},
+           "precision": precision, "options": dict(options),
            "t_end": t_end if t_end is not None else scene.t_end, "l1": None,
            "warnings": []}
     t0 = _time.perf_counter()
@@ -190,15 +191,12 @@ def run_case(case: Case, precision: str = "f64", n: int = 400, **options) -> dic
     return out
 
 
-_RUN_AND_PHYSICS = frozenset((
-    "cfl", "force_cfl", "kernel", "eta_h", "viscosity", "viscosity_switch", "conductivity",
-    "formulation", "gradient", "h_iterations", "max_steps", "chunk_steps", "fixed_dt",
-    "alpha", "beta", "alpha_u"))
-
-
 def _finite(frame: dict) -> bool:
-    return all(np.all(np.isfinite(np.asarray(v))) for k, v in frame.items()
-               if isinstance(v, np.ndarray) and v.dtype.kind == "f")
+    try:
+        check_finite(frame, "a frame")
+    except ValueError:
+        return False
+    return True
 
 
 def _finite_state(err: SimulationError) -> bool:
