@@ -15,13 +15,14 @@ t = 1) with the same options: its L1(rho)/<rho>, L1(P)/p, max |P - p|/p and the 
 its particles that stay inside the moved square.
 
 The Gresho vortex (2-D, a shear flow in pressure balance, to t = 1; its scene's M6 kernel at
-h = 2.4 dx) with no switch, Balsara's and Morris & Monaghan's: L1(v_phi) for r < 0.5 and the
-kinetic energy kept.
+h = 2.4 dx) with no switch, Balsara's, Morris & Monaghan's (alone and with Balsara's
+factor) and Cullen & Dehnen's (at its
+default floor alpha_min = 0.1 and at 0): L1(v_phi) for r < 0.5 and the kinetic energy kept.
 
 Writes ``benchmarks/results/options.json`` and prints the tables. Usage::
 
-    python benchmarks/options.py [--sod-n 360 720 1440] [--square-n 64] [--gresho-n 64]
-                                 [--options ...]
+    python benchmarks/options.py [--sod-n 360 720 1440] [--square-n 64] [--gresho-n 64 100]
+                                 [--options ...] [--gresho ...]
 """
 
 from __future__ import annotations
@@ -41,11 +42,16 @@ OPTIONS = {
     "conductivity=velocity": {"conductivity": "velocity"},
     "viscosity_switch=balsara": {"viscosity_switch": "balsara"},
     "viscosity_switch=mm97": {"viscosity_switch": "mm97"},
+    "viscosity_switch=mm97_balsara": {"viscosity_switch": "mm97_balsara"},
+    "viscosity_switch=cd10": {"viscosity_switch": "cd10"},
 }
 # The Gresho vortex runs with its scene's kernel and width (M6, h = 2.4 dx) and each switch.
 GRESHO = {"viscosity_switch=none": {"viscosity_switch": None},
           "viscosity_switch=balsara": {"viscosity_switch": "balsara"},
-          "viscosity_switch=mm97": {"viscosity_switch": "mm97"}}
+          "viscosity_switch=mm97": {"viscosity_switch": "mm97"},
+          "viscosity_switch=mm97_balsara": {"viscosity_switch": "mm97_balsara"},
+          "viscosity_switch=cd10": {"viscosity_switch": "cd10"},
+          "viscosity_switch=cd10,alpha_min=0": {"viscosity_switch": "cd10", "alpha_min": 0.0}}
 WINDOW = 0.03
 
 
@@ -109,8 +115,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sod-n", type=int, nargs="*", default=[360, 720, 1440])
     ap.add_argument("--square-n", type=int, nargs="*", default=[64])
-    ap.add_argument("--gresho-n", type=int, nargs="*", default=[64])
+    ap.add_argument("--gresho-n", type=int, nargs="*", default=[64, 100])
     ap.add_argument("--options", nargs="*", default=list(OPTIONS), choices=list(OPTIONS))
+    ap.add_argument("--gresho", nargs="*", default=list(GRESHO), choices=list(GRESHO))
     ap.add_argument("--name", default="options")
     args = ap.parse_args()
     sod, square = [], []
@@ -124,8 +131,8 @@ def main() -> None:
             print(f"done: square {n} {label}", flush=True)
     gresho = []
     for n in args.gresho_n:
-        for label, kw in GRESHO.items():
-            gresho.append(run_gresho(n, label, kw))
+        for label in args.gresho:
+            gresho.append(run_gresho(n, label, GRESHO[label]))
             print(f"done: gresho {n} {label}", flush=True)
     if sod:
         print(table(sod, [("n", "n", "d"), ("option", "option", ""),

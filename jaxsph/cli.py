@@ -330,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--fit", default="alpha,beta",
                    help="the parameters to fit, comma-separated (alpha, beta, gamma; alpha_u "
                    "with --set conductivity=price2008; alpha_min, sigma with --set "
-                   "viscosity_switch=mm97; or the scene's initial quantities: "
+                   "viscosity_switch=mm97 or cd10; or the scene's initial quantities: "
                    "sod p_left, p_right; sedov energy)")
     t.add_argument("--guess", action="append", metavar="KEY=VALUE",
                    help="the starting value of a fitted quantity (default: the scene's; "

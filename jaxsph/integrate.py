@@ -69,16 +69,21 @@ class SimState(eqx.Module):
 def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics: Physics,
               search: NeighborSearch, time: float | Array = 0.0) -> SimState:
     """DRIFT1(0) and the first CALCFORCE: ``v_pred = v, e_pred = e``. With the mm97 switch,
-    particles without an alpha start at the switch's ceiling ``params.alpha``."""
+    particles without an alpha start at the switch's ceiling ``params.alpha``; with cd10 at
+    its floor ``params.alpha_min`` (raised at once where the first evaluation sees a
+    converging flow)."""
     alpha = particles.alpha
-    if physics.viscosity_switch == "mm97":
+    if physics.alpha_switch:
         if alpha is None:
-            alpha = jnp.full_like(particles.internal_energy, 1.0) * params.alpha
+            start = params.alpha_min if physics.viscosity_switch == "cd10" else params.alpha
+            alpha = jnp.full_like(particles.internal_energy, 1.0) * start
     else:
         alpha = None
     d = calcforce(particles.position, particles.velocity, particles.internal_energy,
                   particles.mass, particles.smoothing_length, nbrs, params, physics, search,
                   alpha)
+    if d.alpha_loc is not None:
+        alpha = jnp.maximum(alpha, d.alpha_loc)
     p = Particles(particles.position, particles.velocity, particles.internal_energy,
                   particles.mass, d.smoothing_length, alpha)
     dtype = particles.position.dtype
@@ -89,6 +94,17 @@ def _bounded_alpha(alpha: Array) -> Array:
     """A switch's alpha after an explicit update, kept >= 0 (a step longer than the decay
     time would overshoot the floor)."""
     return jnp.maximum(alpha, 0.0)
+
+
+def _decayed_alpha(alpha: Array, d: Derivatives, params: Params, dt: Array) -> Array:
+    """The cd10 switch's alpha after a step: up to ``alpha_loc`` at once where it is higher,
+    then an exact exponential decay towards it on ``tau = h / (sigma c)``."""
+    loc = d.alpha_loc
+    up = jnp.maximum(alpha, loc)
+    c = d.sound_speed
+    hot = c > 0
+    rate = jnp.where(hot, params.sigma * c / d.smoothing_length, 0.0)
+    return loc + (up - loc) * jnp.exp(-rate * dt)
 
 
 def _halves(physics: Physics, search: NeighborSearch, fixed_dt: float | None):
@@ -108,17 +124,25 @@ def _halves(physics: Physics, search: NeighborSearch, fixed_dt: float | None):
         r = shift(p.position, p.velocity * half)                       # DRIFT1
         v_pred = p.velocity + d.accel * half
         e_pred = p.internal_energy + d.dedt * half
-        a_pred = None if p.alpha is None else _bounded_alpha(p.alpha + d.dalpha_dt * half)
+        if p.alpha is None or d.dalpha_dt is None:  # cd10: alpha moves only in correct
+            a_pred = p.alpha
+        else:
+            a_pred = _bounded_alpha(p.alpha + d.dalpha_dt * half)
         return r, v_pred, e_pred, dt, last, a_pred
 
     def correct(state: SimState, mid, nbrs: NeighborList, params: Params, t_end: Array):
         p = state.particles
         r, v_pred, e_pred, dt, last, a_pred = mid
         new = calcforce(r, v_pred, e_pred, p.mass, p.smoothing_length, nbrs, params,
-                        physics, search, a_pred)                        # CALCFORCE
+                        physics, search, a_pred, state.derivs.accel)    # CALCFORCE
         v = p.velocity + new.accel * dt                                 # KICK
         e = p.internal_energy + new.dedt * dt
-        alpha = None if p.alpha is None else _bounded_alpha(p.alpha + new.dalpha_dt * dt)
+        if p.alpha is None:
+            alpha = None
+        elif new.alpha_loc is not None:
+            alpha = _decayed_alpha(p.alpha, new, params, dt)
+        else:
+            alpha = _bounded_alpha(p.alpha + new.dalpha_dt * dt)
         r = shift(r, v * 0.5 * dt)                                     # DRIFT2
         particles = Particles(r, v, e, p.mass, new.smoothing_length, alpha)
         t = jnp.where(last, t_end, state.time + dt)

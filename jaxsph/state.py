@@ -30,7 +30,9 @@ from .boundary import check_positions, normalize_boundary
 
 FORMULATIONS = ("gradh", "averaged")
 VISCOSITIES = ("monaghan", None)
-SWITCHES = (None, "balsara", "mm97")
+SWITCHES = (None, "balsara", "mm97", "mm97_balsara", "cd10")
+# The switches whose alpha is per particle, part of the particle state.
+ALPHA_SWITCHES = ("mm97", "mm97_balsara", "cd10")
 CONDUCTIVITIES = (None, "price2008", "velocity")
 GRADIENTS = ("kernel", "iad")
 EOS_CHOICES = ("ideal", "isothermal")
@@ -46,8 +48,9 @@ class Particles(eqx.Module):
         mass: ``[n]``.
         smoothing_length: ``[n]`` h (the current iterate for adaptive h).
         alpha: ``[n]`` the per-particle viscosity alpha_a of the Morris & Monaghan switch
-            (``viscosity_switch="mm97"``), or None without it (the first force evaluation
-            sets it to ``params.alpha``, the switch's ceiling, where it is None).
+            (``viscosity_switch="mm97"``) or of Cullen & Dehnen's (``"cd10"``), or None
+            without one (where it is None, the first force evaluation sets it to
+            ``params.alpha``, the ceiling, for mm97 and to ``params.alpha_min`` for cd10).
     """
 
     position: Array
@@ -75,7 +78,8 @@ class Params(eqx.Module):
     """Differentiable scalars: Monaghan viscosity ``alpha``, ``beta``, adiabatic ``gamma`` and
     the artificial conductivity's ``alpha_u`` (used only where ``Physics.conductivity`` is
     set), and the Morris & Monaghan switch's floor ``alpha_min`` and decay constant ``sigma``
-    (used only with ``viscosity_switch="mm97"``, whose ceiling is ``alpha``). The last three
+    (used only with ``viscosity_switch="mm97"`` or ``"cd10"``, whose ceiling is ``alpha``;
+    cd10's alpha decays on ``tau_a = h_a / (sigma c_a)`` as mm97's does). The last three
     have defaults (1, 0.1, 0.1), so ``Params(alpha, beta, gamma)`` still builds."""
 
     alpha: Array
@@ -126,7 +130,16 @@ class Physics:
             particle state, with ``d alpha_a/dt = -(alpha_a - alpha_min) / tau_a +
             max(-div v_a, 0) (alpha - alpha_a)``, ``tau_a = h_a / (sigma c_a)``; the pair
             takes ``alpha_ab = (alpha_a + alpha_b)/2`` and ``beta_ab = (beta / alpha)
-            alpha_ab``, that is 2 alpha_ab at the defaults); not built unless asked for.
+            alpha_ab``, that is 2 alpha_ab at the defaults), "mm97_balsara" (both: mm97's
+            alpha_ab and Balsara's factor on each pair) or "cd10" (Cullen & Dehnen 2010,
+            in the form Phantom uses, Price et al. 2018: the shock indicator is the rate
+            at which the flow starts to converge, ``A_a = xi_a max(-d(div v_a)/dt, 0)``,
+            with ``d(div v)/dt = div a - tr(grad v . grad v)`` from the last force
+            evaluation's accelerations and the limiter ``xi_a = max(-div v_a, 0)^2 /
+            (max(-div v_a, 0)^2 + |curl v_a|^2)``; ``alpha_loc = clip(10 h_a^2 A_a / c_a^2,
+            alpha_min, alpha)``; a particle's alpha jumps up to alpha_loc at once and
+            decays towards it on ``tau_a``; the pair terms as mm97's); not built unless
+            asked for.
         gradient: how the pressure force and the compression work take their gradients:
             "kernel" (grad W, SPEC.md sections 4-5) or "iad" (the integral approach of
             Garcia-Senz et al. 2012 in its conservative form, Rosswog 2015: grad_a W_ab is
@@ -165,6 +178,11 @@ class Physics:
     cfl: float = 0.3
     force_cfl: float = 0.25
     precision: str = "f64"
+
+    @property
+    def alpha_switch(self) -> bool:
+        """Whether the switch keeps a per-particle alpha in the particle state."""
+        return self.viscosity_switch in ALPHA_SWITCHES
 
     def __post_init__(self):
         from .kernels import get_kernel

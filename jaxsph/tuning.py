@@ -614,9 +614,9 @@ def tune(scene: str = "sod", *, fit=("alpha", "beta"), target: str | Path | None
         raise ValueError("alpha_u acts only with a conductivity: set conductivity=price2008 "
                          "(or velocity) to fit it")
     for k in ("alpha_min", "sigma"):
-        if k in fit and sc.physics.viscosity_switch != "mm97":
-            raise ValueError(f"{k} acts only with the Morris & Monaghan switch: set "
-                             f"viscosity_switch=mm97 to fit it")
+        if k in fit and not sc.physics.alpha_switch:
+            raise ValueError(f"{k} acts only with a per-particle alpha switch: set "
+                             f"viscosity_switch=mm97 (or cd10) to fit it")
     initial_fit = tuple(k for k in fit if k not in PARAMETERS)
     start = {k: float(guess.get(k, sc.values[k])) for k in initial_fit}
     physics = replace(sc.physics, precision=precision)

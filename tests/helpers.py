@@ -22,3 +22,28 @@ def total_energy(frame):
 
 def total_momentum(frame):
     return (frame["mass"][:, None] * frame["velocity"]).sum(axis=0)
+
+
+def sod_switch_alpha(tmp_path, switch: str):
+    """A Sod run (n = 360) with a per-particle alpha switch, its files in ``tmp_path``:
+    ``(result, x, alpha)`` of the last frame, after checking that ``final.h5`` holds the
+    frame's alpha."""
+    import h5py
+
+    res = jaxsph.run("sod", n=360, viscosity_switch=switch, out=tmp_path)
+    f = res.frames[-1]
+    with h5py.File(tmp_path / "final.h5") as h5:
+        np.testing.assert_array_equal(h5["alpha"][:], f["alpha"])
+    return res, np.asarray(f["position"])[:, 0], np.asarray(f["alpha"])
+
+
+def open_lattice(n: int = 24):
+    """A square lattice of n^2 particles in the open unit square (dx = 1/n, m = dx^2,
+    h = 1.2 dx, e = 1.5) and the mask of those at least 3 dx from its edges:
+    ``(pos, inner, m, h, e)``."""
+    dx = 1.0 / n
+    ax = (np.arange(n) + 0.5) * dx
+    pos = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
+    inner = np.all(np.abs(pos - 0.5) < 0.5 - 3.0 * dx, axis=1)
+    m, h, e = np.full(len(pos), dx * dx), np.full(len(pos), 1.2 * dx), np.full(len(pos), 1.5)
+    return pos, inner, m, h, e

@@ -10,6 +10,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import open_lattice, sod_switch_alpha
 
 import jaxsph
 from jaxsph.neighbors import allocate
@@ -38,12 +39,8 @@ def test_alpha_decays_at_rest_as_the_exact_exponential():
 
 
 def test_alpha_rate_in_a_uniform_compression():
-    n, k = 24, 0.3
-    dx = 1.0 / n
-    ax = (np.arange(n) + 0.5) * dx
-    pos = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
-    inner = np.all(np.abs(pos - 0.5) < 0.5 - 3.0 * dx, axis=1)
-    m, h, e = np.full(len(pos), dx * dx), np.full(len(pos), 1.2 * dx), np.full(len(pos), 1.5)
+    k = 0.3
+    pos, inner, m, h, e = open_lattice(24)
     physics = Physics(dim=2, box=(1.0, 1.0), boundary="open", adaptive_h=False,
                       formulation="averaged", viscosity_switch="mm97")
     search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h))
@@ -62,13 +59,8 @@ def test_alpha_rate_in_a_uniform_compression():
 
 
 def test_sod_switch_holds_alpha_at_the_shock_only(tmp_path):
-    import h5py
-
-    res = jaxsph.run("sod", n=360, viscosity_switch="mm97", out=tmp_path)
+    res, x, alpha = sod_switch_alpha(tmp_path, "mm97")
     f = res.frames[-1]
-    with h5py.File(tmp_path / "final.h5") as h5:
-        np.testing.assert_array_equal(h5["alpha"][:], f["alpha"])
-    x, alpha = np.asarray(f["position"])[:, 0], np.asarray(f["alpha"])
     shock = 0.3504  # the exact shock position at t = 0.2
     at_shock = alpha[np.abs(x - shock) < 0.02]
     assert at_shock.max() > 0.4
@@ -95,3 +87,36 @@ def test_the_switch_keeps_a_shear_flows_energy():
             ["kinetic_energy_kept"] for s in (None, "mm97")}
     assert kept[None] < 0.45
     assert kept["mm97"] > 0.7
+
+
+def test_mm97_balsara_scales_the_switched_viscosity_by_balsaras_factor():
+    """``mm97_balsara``: mm97's alpha and rate, and each pair's viscosity times Balsara's
+    factor. A uniform compression (div v = -2k) with a rigid rotation (|curl v| = 2w) on
+    top: the rotation adds no approach, so mm97's viscous force is the compression's, and
+    Balsara's factor is 2k / (2k + 2w + 1e-4 c/h) everywhere in the interior."""
+    k, w, dx = 0.3, 3.0, 1.0 / 24
+    pos, inner, m, h, e = open_lattice(24)
+    r = pos - 0.5
+    v = -k * r + w * np.stack([-r[:, 1], r[:, 0]], -1)
+    params = Params.create(alpha=1.5, beta=3.0, alpha_min=0.1, sigma=0.15)
+    alpha = np.full(len(pos), 0.8)
+
+    def derivs(**kw):
+        physics = Physics(dim=2, box=(1.0, 1.0), boundary="open", adaptive_h=False,
+                          formulation="averaged", **kw)
+        search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h))
+        return calcforce(jnp.asarray(pos), jnp.asarray(v), jnp.asarray(e), jnp.asarray(m),
+                         jnp.asarray(h), nbrs, params, physics, search,
+                         jnp.asarray(alpha) if kw.get("viscosity_switch") else None)
+
+    bare = np.asarray(derivs(viscosity=None).accel)
+    mm = derivs(viscosity_switch="mm97")
+    both = derivs(viscosity_switch="mm97_balsara")
+    np.testing.assert_array_equal(np.asarray(both.dalpha_dt), np.asarray(mm.dalpha_dt))
+    visc_mm = (np.asarray(mm.accel) - bare)[inner]
+    visc_both = (np.asarray(both.accel) - bare)[inner]
+    c = np.sqrt(5.0 / 3.0 * 2.0 / 3.0 * 1.5)
+    f = 2 * k / (2 * k + 2 * w + 1e-4 * c / (1.2 * dx))
+    big = np.linalg.norm(visc_mm, axis=1) > 0.1 * np.abs(visc_mm).max()
+    ratio = np.sum(visc_both * visc_mm, axis=1)[big] / np.sum(visc_mm**2, axis=1)[big]
+    np.testing.assert_allclose(ratio, f, rtol=0.03)

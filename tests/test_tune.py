@@ -112,6 +112,14 @@ def test_gradients_of_the_options_constants_match_finite_differences():
 
 
 @pytest.mark.slow
+def test_gradients_of_the_cd10_switch_constants_match_finite_differences():
+    """The Cullen & Dehnen switch's alpha (its ceiling), alpha_min and sigma through its
+    jump (a max) and its exponential decay, 300 fixed steps of Sod."""
+    _fd_check(300, rtol=5e-6, names=("alpha", "alpha_min", "sigma"), p_left=False,
+              viscosity_switch="cd10")
+
+
+@pytest.mark.slow
 def test_tuning_gradient_matches_finite_differences_over_1000_steps():
     _fd_check(1000, t_end=0.2, rtol=2e-6)
 
@@ -189,7 +197,7 @@ def test_tune_errors_come_before_anything_compiles(tmp_path, monkeypatch):
              (dict(target=tmp_path / "none.h5"), "does not exist"),
              (dict(fit="p_middle"), "choose from alpha, beta, gamma, alpha_u, alpha_min, sigma, "
                                        "p_left, p_right"),
-             (dict(fit="sigma"), "sigma acts only with the Morris & Monaghan switch"),
+             (dict(fit="sigma"), "sigma acts only with a per-particle alpha switch"),
              (dict(fit="alpha,alpha_u"), "alpha_u acts only with a conductivity"),
              (dict(fit="alpha", guess={"p_left": 0.5}), "fit does not name"),
              (dict(fit="p_left", guess={"p_left": -1.0}), "> 0"),

@@ -47,7 +47,7 @@ def write_snapshot(path: str | Path, frame: dict, *, box, origin, gamma: float) 
             if name == "position":
                 data = data + np.asarray(origin, dtype=data.dtype)[None, :]
             f.create_dataset(name, data=data)
-        if "alpha" in frame:  # the mm97 switch's per-particle alpha
+        if "alpha" in frame:  # a switch's per-particle alpha (mm97, cd10)
             f.create_dataset("alpha", data=np.asarray(frame["alpha"]))
         f.attrs["time"] = float(frame["time"])
         f.attrs["step"] = int(frame["step"])

@@ -63,6 +63,8 @@ class Derivatives(eqx.Module):
         h_residual: scalar, max relative residual of the h solve.
         overflow: int32 overflow bits of the pair blocks (``GHOSTS_FULL``), 0 when clean.
         dalpha_dt: ``[n]`` d alpha_a/dt of the mm97 switch, or None without it.
+        alpha_loc: ``[n]`` the cd10 switch's local alpha (the value a particle's alpha
+            jumps up to, and decays towards), or None without it.
     """
 
     accel: Array
@@ -77,6 +79,7 @@ class Derivatives(eqx.Module):
     h_residual: Array
     overflow: Array
     dalpha_dt: Array | None = None
+    alpha_loc: Array | None = None
 
 
 def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array,
@@ -109,6 +112,48 @@ def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array
     curl_norm = jnp.sqrt(jnp.sum(curl * curl, axis=-1))
     scale = rho if omega is None else rho * omega
     return div / scale, curl_norm / scale
+
+
+def velocity_gradient_tensor(blocks, velocity: Array, accel: Array, mass: Array, h: Array,
+                             rho: Array, physics: Physics,
+                             omega: Array | None = None) -> tuple[Array, Array]:
+    """``(grad v [n, dim, dim], div a [n])``, with ``grad v[a, i, j] = d v_i / d x_j`` at a
+    from ``Omega_a rho_a grad v_a = sum_b m_b (v_b - v_a) (x) grad_a W(r_ab, h_a)`` and
+    ``div a`` from the same sum over the accelerations ``accel`` [n, dim] (the estimator of
+    :func:`velocity_gradient`; a mirror ghost reflects both vectors)."""
+    kernel, dim = physics.kernel_obj, physics.dim
+    grad_v = jnp.zeros((h.shape[0], dim, dim), h.dtype)
+    div_a = jnp.zeros_like(h)
+    for blk in blocks:
+        mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
+        grad = blk.dr * kernel.dw_dr_over_r(blk.r, blk.gather_rows(h)[:, None], dim)[..., None]
+        v_ba = blk.neighbor_velocity(velocity) - blk.gather_rows(velocity)[:, None, :]
+        a_ba = blk.neighbor_velocity(accel) - blk.gather_rows(accel)[:, None, :]
+        gv = jnp.einsum("rk,rki,rkj->rij", mb, v_ba, grad)
+        da = jnp.sum(mb * jnp.sum(a_ba * grad, axis=-1), axis=1)
+        grad_v, div_a = blk.scatter_many((grad_v, div_a), (gv, da))
+    scale = rho if omega is None else rho * omega
+    return grad_v / scale[:, None, None], div_a / scale
+
+
+def cullen_dehnen(grad_v: Array, div_a: Array, c: Array, h: Array, params: Params) -> Array:
+    """Cullen & Dehnen (2010) in Phantom's form (Price et al. 2018): the local alpha
+    ``clip(10 h^2 xi max(-d(div v)/dt, 0) / c^2, alpha_min, alpha)`` with
+    ``d(div v)/dt = div a - tr(grad v . grad v)`` and the limiter ``xi = max(-div v, 0)^2 /
+    (max(-div v, 0)^2 + |curl v|^2)`` (1 where both vanish)."""
+    div = jnp.trace(grad_v, axis1=1, axis2=2)
+    ddiv_dt = div_a - jnp.einsum("nij,nji->n", grad_v, grad_v)
+    anti = grad_v - jnp.swapaxes(grad_v, 1, 2)
+    curl2 = 0.5 * jnp.sum(anti * anti, axis=(1, 2))  # |curl v|^2 in any dimension
+    fac = jnp.maximum(-div, 0.0) ** 2
+    den = fac + curl2
+    ok = den > 0
+    xi = jnp.where(ok, fac / jnp.where(ok, den, 1.0), 1.0)
+    c2 = c * c
+    hot = c2 > 0
+    source = 10.0 * h * h * xi * jnp.maximum(-ddiv_dt, 0.0)
+    loc = jnp.where(hot, source / jnp.where(hot, c2, 1.0), params.alpha)
+    return jnp.clip(loc, params.alpha_min, params.alpha)
 
 
 def _inverse_spd(m: Array, dim: int) -> tuple[Array, Array]:
@@ -292,7 +337,8 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
 
 def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Array,
               h: Array, nbrs: NeighborList, params: Params, physics: Physics,
-              search: NeighborSearch, alpha: Array | None = None) -> Derivatives:
+              search: NeighborSearch, alpha: Array | None = None,
+              accel_prev: Array | None = None) -> Derivatives:
     """Accelerations and de/dt for one state.
 
     Args:
@@ -301,26 +347,36 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         nbrs: the neighbour list (valid at ``position``; see ``NeighborSearch.update``).
         params: differentiable alpha, beta, gamma. physics: static choices.
         search: the list's static description (boundaries, ghost buffer sizes).
-        alpha: ``[n]`` the per-particle alpha of the mm97 switch (required with it).
+        alpha: ``[n]`` the per-particle alpha of the mm97 or cd10 switch (required with
+            either).
+        accel_prev: ``[n, dim]`` the last force evaluation's accelerations, from which the
+            cd10 switch takes d(div v)/dt (None: zero, as at the first evaluation).
     """
     blocks, overflow = jax.named_call(make_pairs, name="pairs")(position, nbrs, search)
     dens = jax.named_call(compute_density, name="density")(blocks, mass, h, physics)
     rho, h = dens.density, dens.smoothing_length
     P, c = pressure_and_sound_speed(rho, internal_energy, params, physics)
-    switch = None
-    if physics.viscosity_switch == "balsara":
+    switch = dalpha = alpha_loc = None
+    if physics.alpha_switch and alpha is None:
+        raise ValueError(f"viscosity_switch {physics.viscosity_switch!r} needs the particles' "
+                         "alpha (Particles.alpha; bootstrap sets it)")
+    if physics.viscosity_switch in ("balsara", "mm97", "mm97_balsara"):
         with jax.named_scope("viscosity_switch"):
             div, curl = velocity_gradient(blocks, velocity, mass, h, rho, physics,
                                           dens.omega)
-            switch = balsara(div, curl, c, h)
-    dalpha = None
-    if physics.viscosity_switch == "mm97":
-        if alpha is None:
-            raise ValueError("viscosity_switch 'mm97' needs the particles' alpha (Particles."
-                             "alpha; bootstrap sets it)")
+            if physics.viscosity_switch != "mm97":
+                switch = balsara(div, curl, c, h)
+            if physics.viscosity_switch != "balsara":
+                dalpha = morris_monaghan(alpha, div, c, h, params)
+            else:
+                alpha = None
+    elif physics.viscosity_switch == "cd10":
         with jax.named_scope("viscosity_switch"):
-            div, _ = velocity_gradient(blocks, velocity, mass, h, rho, physics, dens.omega)
-            dalpha = morris_monaghan(alpha, div, c, h, params)
+            a_prev = jnp.zeros_like(velocity) if accel_prev is None else accel_prev
+            grad_v, div_a = velocity_gradient_tensor(blocks, velocity, a_prev, mass, h, rho,
+                                                     physics, dens.omega)
+            alpha_loc = cullen_dehnen(grad_v, div_a, c, h, params)
+            alpha = jnp.maximum(alpha, alpha_loc)  # the jump up, before this evaluation
     else:
         alpha = None
     iad = None
@@ -344,4 +400,5 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
     dt, limiter = courant_dt(h, c, mu_max, accel, params, physics, alpha)
     return Derivatives(accel=accel, dedt=dedt, density=rho, pressure=P, sound_speed=c,
                        smoothing_length=h, omega=dens.omega, dt=dt, dt_limiter=limiter,
-                       h_residual=dens.h_residual, overflow=overflow, dalpha_dt=dalpha)
+                       h_residual=dens.h_residual, overflow=overflow, dalpha_dt=dalpha,
+                       alpha_loc=alpha_loc)

@@ -21,7 +21,7 @@ def courant_dt(h: Array, c: Array, mu_max: Array, accel: Array, params: Params,
 
     Courant: ``C_cfl min_a h_a / (c_a + 1.2 (alpha c_a + beta max_b |mu_ab|))``;
     force:   ``C_f min_a sqrt(h_a / |a_a|)``. Without viscosity the alpha/beta terms vanish.
-    With a per-particle ``alpha`` [n] (the mm97 switch) each particle's signal takes its own
+    With a per-particle ``alpha`` [n] (the mm97 or cd10 switch) each particle's signal takes its own
     alpha_a and ``beta_a = (beta / alpha) alpha_a``.
     """
     if physics.viscosity is None:
