@@ -5,9 +5,11 @@ resolutions on the scene's defaults otherwise, and reports the scene's headline 
 observed order (least-squares slope of log error against log 1/n) and the wall time of each
 run (setup + compile + run, in this process; the persistent compilation cache is off, so
 every run pays its own compiling), next to the peer's figure where one was measured on this
-machine (PySPH 1.0b2, serial; see the README). Writes ``benchmarks/results/accuracy.json``
-and prints the table; ``--readme`` also rewrites the accuracy table of the README between
-its markers. With ``--only``, the other studies keep their rows from the last run's JSON. Usage::
+machine (PySPH 1.0b2, serial; see the README) and, for Sod, pyclaw's figures from
+``benchmarks/godunov_sod.py``'s last run (``results/godunov_sod.json``). Writes
+``benchmarks/results/accuracy.json`` and prints the table; ``--readme`` also rewrites the
+accuracy table of the README between its markers. With ``--only``, the other studies keep
+their rows from the last run's JSON. Usage::
 
     python benchmarks/accuracy.py [--only sod sedov ...] [--quick] [--readme]
 """
@@ -79,6 +81,17 @@ EXTRA = {  # further figures worth a column
 }
 
 
+def measured_peers(study: str) -> dict:
+    """Peer figures that another benchmark measured on this machine and wrote to
+    ``results/``: for Sod, pyclaw's (HLLC, MC) from ``benchmarks/godunov_sod.py``, on the same
+    window metric. ``{n: [(value, who)]}``; empty where that benchmark has not run."""
+    path = RESULTS / "godunov_sod.json"
+    if study != "sod" or not path.exists():
+        return {}
+    return {r["n"]: [(r["l1_rho"], r["method"])] for r in json.loads(path.read_text())["rows"]
+            if r["method"].startswith("pyclaw")}
+
+
 def _get(summary: dict, key: str):
     out = summary
     for part in key.split("."):
@@ -105,17 +118,23 @@ def run_study(study, quick: bool) -> list[dict]:
         print(f"  {name} n={n}: {label} = {err:.4g}  ({wall:.1f} s) {extra}", flush=True)
     used = [r["n"] for r in rows]
     order = observed_order(used, errs) if len(rows) >= 2 else float("nan")
+    every = {n: [peer] for n, peer in peers.items()}
+    for n, more in measured_peers(name).items():
+        every.setdefault(n, []).extend(more)
+
+    def text(n):
+        return "; ".join(f"{value:.3g} ({who})" for value, who in every.get(n, []))
+
     for r in rows:
         r["order"] = order
-        peer = peers.get(r["n"])
-        r["peer"] = f"{peer[0]:.3g} ({peer[1]})" if peer else ""
-    for n, (value, who) in peers.items():
+        r["peer"] = text(r["n"])
+    for n in every:
         if n not in used:
             rows.append({"study": name, "scene": scene, "options": kw, "n": n,
                          "particles": None, "error": float("nan"), "measure": label,
                          "steps": 0, "wall_s": float("nan"), "compile_s": float("nan"),
                          "energy_change": float("nan"), "extra": {}, "order": float("nan"),
-                         "peer": f"{value:.3g} ({who})"})
+                         "peer": text(n)})
     return rows
 
 

@@ -14,11 +14,13 @@ ratio to pyclaw's L1(rho). Usage::
 
     python benchmarks/godunov_sod.py [--n 360 720 1440] [--sph default gradient=iad ...]
                                      [--pyclaw-python PATH]
+    python benchmarks/godunov_sod.py --markdown benchmarks/results/godunov_sod.json
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import tempfile
 import time
@@ -107,13 +109,30 @@ def run_sph(n: int, label: str) -> dict:
     return {"n": n, "method": f"jaxsph SPH {label}", **ours, "wall_s": wall}
 
 
+def markdown(rows: list[dict]) -> str:
+    """The README's table."""
+    out = ["| n | method | L1(rho) | dx-weighted | L1(v) | L1(P) | / pyclaw | wall s |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['n']} | {r['method'].replace('jaxsph SPH ', 'SPH ')} "
+                   f"| {r['l1_rho']:.2e} | {r['l1_rho_dx']:.2e} | {r['l1_v']:.2e} "
+                   f"| {r['l1_p']:.2e} | {r['vs_pyclaw']:.2f} | {r['wall_s']:.2f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, nargs="*", default=[360, 720, 1440])
     ap.add_argument("--sph", nargs="*", default=["default"],
                     help="SPH options, each 'default' or comma-separated key=value")
     ap.add_argument("--pyclaw-python", type=Path, default=PYCLAW_PYTHON)
+    ap.add_argument("--name", default="godunov_sod", help="the results JSON's name")
+    ap.add_argument("--markdown", metavar="JSON", type=Path,
+                    help="print the README's table from a results JSON and exit")
     args = ap.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(args.markdown.read_text())["rows"]))
+        return
     rows = run_pyclaw(args.n, args.pyclaw_python)
     rows += [run_muscl(n) for n in args.n]
     for n in args.n:
@@ -129,7 +148,7 @@ def main() -> None:
                        ("l1_v", "L1 v", ".3e"),
                        ("l1_p", "L1 P", ".3e"), ("vs_pyclaw", "/ pyclaw", ".2f"),
                        ("samples", "samples", "d"), ("wall_s", "wall s", ".2f")]))
-    path = write_json("godunov_sod", {"machine": machine(), "window": WINDOW, "t": T_END,
+    path = write_json(args.name, {"machine": machine(), "window": WINDOW, "t": T_END,
                                       "rows": rows})
     print(f"\nwrote {path}")
 

@@ -23,12 +23,15 @@ Writes ``benchmarks/results/options.json`` and prints the tables. Usage::
 
     python benchmarks/options.py [--sod-n 360 720 1440] [--square-n 64] [--gresho-n 64 100]
                                  [--options ...] [--gresho ...]
+    python benchmarks/options.py --markdown benchmarks/results/options.json
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 from _common import machine, table, write_json
@@ -111,6 +114,28 @@ def run_gresho(n: int, label: str, kw: dict) -> dict:
             "kinetic_kept": m["kinetic_energy_kept"], "wall_s": wall}
 
 
+def markdown(payload: dict) -> str:
+    """The README's tables (Sod, the square, Gresho) from a results JSON."""
+    out = ["| flow | n | option | L1(rho) | L1(v) | L1(P) | L1(e) | pressure blip |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in sorted(payload["sod"], key=lambda r: (list(OPTIONS).index(r["option"])
+                                                   if r["option"] in OPTIONS else 99, r["n"])):
+        out.append(f"| Sod | {r['n']} | {r['option']} | {r['l1_rho']:.2e} | {r['l1_v']:.2e} "
+                   f"| {r['l1_p']:.2e} | {r['l1_e']:.2e} | {r['contact_blip']:.3f} |")
+    out += ["", "| square, n | option | L1(rho)/<rho> | L1(P)/p | max abs(P - p)/p | kept |",
+            "|---|---|---|---|---|---|"]
+    for r in payload["square"]:
+        out.append(f"| {r['n']} | {r['option']} | {r['l1_rho_rel']:.3f} | {r['l1_p_rel']:.3f} "
+                   f"| {r['max_p_dev']:.3f} | {r['shape_kept']:.3f} |")
+    out += ["", "| Gresho, n | switch | L1(v_phi) | kinetic energy kept | wall s |",
+            "|---|---|---|---|---|"]
+    for r in payload["gresho"]:
+        out.append(f"| {r['n']} | {r['option'].replace('viscosity_switch=', '')} "
+                   f"| {r['l1_vphi']:.4f} "
+                   f"| {100 * r['kinetic_kept']:.1f} % | {r['wall_s']:.0f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sod-n", type=int, nargs="*", default=[360, 720, 1440])
@@ -119,7 +144,12 @@ def main() -> None:
     ap.add_argument("--options", nargs="*", default=list(OPTIONS), choices=list(OPTIONS))
     ap.add_argument("--gresho", nargs="*", default=list(GRESHO), choices=list(GRESHO))
     ap.add_argument("--name", default="options")
+    ap.add_argument("--markdown", metavar="JSON", type=Path,
+                    help="print the README's tables from a results JSON and exit")
     args = ap.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(args.markdown.read_text())))
+        return
     sod, square = [], []
     for n in args.sod_n:
         for label in args.options:
