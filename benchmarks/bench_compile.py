@@ -5,7 +5,8 @@ velocities, 5 % of the sound speed, as ``bench_box3d.py`` does in 3-D; one h sca
 the repeated chunks need no re-allocation of the list)
 and a ladder of physics from the simplest (no viscosity, fixed h, the averaged kernel) to
 the fullest (grad-h with its h solve, viscosity with the Balsara switch, the conductivity,
-the integral gradients), reports:
+the integral gradients), then the per-particle alpha switches (mm97, cd10) in Balsara's
+place, reports:
 
 - the equations in one step's jaxpr (nested ones included; :mod:`jaxsph.introspect`) and
   how many sit under each optional term's name scope,
@@ -37,6 +38,15 @@ LADDER = [
     ("+ Balsara switch", {"conductivity": "price2008", "viscosity_switch": "balsara"}),
     ("fullest: + IAD gradients", {"conductivity": "price2008", "viscosity_switch": "balsara",
                                   "gradient": "iad"}),
+    # The per-particle alpha switches in Balsara's place (one more field in the state).
+    # cd10 runs with its floor at 1: at the default 0.1 the noisy lattice loses its order
+    # within 40 steps (as with alpha = 0.1 and no switch) and its lists overflow again and
+    # again; the switch's work is the same at any floor (alpha_min is a traced parameter).
+    ("+ conductivity, mm97 switch", {"conductivity": "price2008", "viscosity_switch": "mm97"}),
+    ("+ conductivity, cd10 switch", {"conductivity": "price2008", "viscosity_switch": "cd10",
+                                     "alpha_min": 1.0}),
+    ("+ conductivity, cd10, IAD", {"conductivity": "price2008", "viscosity_switch": "cd10",
+                                   "alpha_min": 1.0, "gradient": "iad"}),
 ]
 
 
