@@ -30,6 +30,7 @@ import numpy as np
 from _common import machine, table, write_json
 
 import jaxsph
+from jaxsph.cli import _parse_set
 from jaxsph.reference.godunov import solve_euler_1d
 from jaxsph.reference.riemann import RiemannState, exact_riemann
 
@@ -81,16 +82,9 @@ def run_muscl(n: int) -> dict:
 
 
 def parse_option(text: str) -> dict:
-    if text == "default":
-        return {}
-    out = {}
-    for item in text.split(","):
-        k, _, v = item.partition("=")
-        try:
-            out[k] = float(v)
-        except ValueError:
-            out[k] = None if v == "none" else v
-    return out
+    """``default`` or ``key=value,...``, parsed as the command line's ``--set`` (the scene
+    coerces each value)."""
+    return {} if text == "default" else _parse_set(text.split(","))
 
 
 def run_sph(n: int, label: str) -> dict:

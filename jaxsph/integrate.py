@@ -100,11 +100,8 @@ def _decayed_alpha(alpha: Array, d: Derivatives, params: Params, dt: Array) -> A
     """The cd10 switch's alpha after a step: up to ``alpha_loc`` at once where it is higher,
     then an exact exponential decay towards it on ``tau = h / (sigma c)``."""
     loc = d.alpha_loc
-    up = jnp.maximum(alpha, loc)
-    c = d.sound_speed
-    hot = c > 0
-    rate = jnp.where(hot, params.sigma * c / d.smoothing_length, 0.0)
-    return loc + (up - loc) * jnp.exp(-rate * dt)
+    rate = params.sigma * d.sound_speed / d.smoothing_length
+    return loc + (jnp.maximum(alpha, loc) - loc) * jnp.exp(-rate * dt)
 
 
 def _halves(physics: Physics, search: NeighborSearch, fixed_dt: float | None):
