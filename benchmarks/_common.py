@@ -24,9 +24,11 @@ def median(xs):
 
 
 def table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
-    """Format ``rows`` with ``columns`` = [(key, header, format)]."""
+    """Format ``rows`` with ``columns`` = [(key, header, format)] ("-" where a row has no
+    value)."""
     heads = [h for _, h, _ in columns]
-    cells = [[format(r[k], f) if f else str(r[k]) for k, _, f in columns] for r in rows]
+    cells = [["-" if r.get(k) is None else format(r[k], f) if f else str(r[k])
+              for k, _, f in columns] for r in rows]
     widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(heads)]
     line = "  ".join(h.rjust(w) for h, w in zip(heads, widths, strict=True))
     sep = "  ".join("-" * w for w in widths)
@@ -63,3 +65,21 @@ def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=Non
     t0 = time.perf_counter()
     compiled = chunk.lower(state, nbrs, params, t_end, dt_min).compile()
     return compiled, state, nbrs, t_end, dt_min, time.perf_counter() - t0
+
+
+def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int):
+    """Run a :func:`compiled_chunk` ``repeats`` times from ``state``: ``(wall seconds of each
+    run, final state, final list)``; a run that raises a status is an error."""
+    import time
+
+    import jax
+
+    times, s, nb = [], state, nbrs
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        s, nb, status, *_ = compiled(s, nb, params, t_end, dt_min)
+        jax.block_until_ready(s)
+        times.append(time.perf_counter() - t0)
+        if int(status) != 0:
+            raise RuntimeError(f"benchmark run raised status {int(status)}")
+    return times, s, nb

@@ -4,45 +4,39 @@ Times the production step (a compiled chunk of leapfrog steps with the host-side
 in float64 and float32, for the default physics (grad-h, adaptive h: three Newton passes
 over the neighbours per step) and for fixed h (one density pass). The lattice carries small
 random velocities (5 % of the sound speed) so that the neighbour list is rebuilt now and
-then, as in a real flow. Reports medians over repeats. Usage::
+then, as in a real flow. Reports medians over repeats, and each row's speed-up over the
+same case with the passes over all rows at once (``row_chunk=0``, the layout before row
+chunks), measured in the same run. Usage::
 
-    python benchmarks/bench_box3d.py [--n 32] [--steps 10] [--repeats 5]
+    python benchmarks/bench_box3d.py [--n 32 64] [--steps 10] [--repeats 5]
+        [--chunks 0 1024]
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
-import jax
 import numpy as np
-from _common import compiled_chunk, machine, median, table, write_json
+from _common import compiled_chunk, machine, median, table, time_chunks, write_json
 
 import jaxsph
 from jaxsph.neighbors import list_stats
 
 
-def measure(n: int, steps: int, repeats: int, precision: str, label: str, **physics_kw):
+def measure(n: int, steps: int, repeats: int, precision: str, label: str, row_chunk: int,
+            **physics_kw):
     scene = jaxsph.make_scene("uniform", dim=3, n=n, velocity_noise=0.05, **physics_kw)
-    physics = scene.physics.replace(precision=precision)
+    physics = scene.physics.replace(precision=precision, row_chunk=row_chunk)
     params = scene.params.astype(physics.dtype)
     p, search, nbrs = jaxsph.prepare(scene.particles, params, physics)
     compiled, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(p, params, physics, steps,
                                                                      search, nbrs)
-    times = []
-    s, nb = state, nbrs
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        s, nb, status, *_ = compiled(s, nb, params, t_end, dt_min)
-        jax.block_until_ready(s)
-        times.append(time.perf_counter() - t0)
-        if int(status) != 0:
-            raise RuntimeError(f"benchmark run raised status {int(status)}")
+    times, s, nb = time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats)
     per_step = median(times) / steps
     count = p.n
     info = list_stats(search, nbrs, p.smoothing_length)
     k = info["real_mean"]
-    return {"case": label, "precision": precision, "particles": count,
+    return {"case": label, "precision": precision, "row_chunk": row_chunk, "particles": count,
             "neighbours": k, "slots": info["slots"], "s_per_step": per_step,
             "steps_per_s": 1.0 / per_step, "particle_steps_per_s": count / per_step,
             "pairs_per_s": count * k / per_step, "compile_s": compile_s,
@@ -51,16 +45,31 @@ def measure(n: int, steps: int, repeats: int, precision: str, label: str, **phys
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--n", type=int, default=32)
+    ap.add_argument("--n", type=int, nargs="+", default=[32])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--chunks", type=int, nargs="+", default=[0, 1024],
+                    help="row_chunk values to compare (0: all rows at once)")
+    ap.add_argument("--fixed-h", action="store_true", help="also the fixed-h case")
     args = ap.parse_args()
     rows = []
-    for label, kw in (("gradh, adaptive h", {}),
-                      ("fixed h", {"formulation": "averaged", "adaptive_h": False})):
-        for precision in ("f64", "f32"):
-            rows.append(measure(args.n, args.steps, args.repeats, precision, label, **kw))
-            print(f"done: {label} {precision}", flush=True)
+    cases = [("gradh, adaptive h", {})]
+    if args.fixed_h:
+        cases.append(("fixed h", {"formulation": "averaged", "adaptive_h": False}))
+    for n in args.n:
+        for label, kw in cases:
+            for precision in ("f64", "f32"):
+                base = None
+                for chunk in args.chunks:
+                    row = measure(n, args.steps, args.repeats, precision, label, chunk, **kw)
+                    base = base or row["s_per_step"]
+                    row["speedup"] = base / row["s_per_step"]
+                    rows.append(row)
+                    print(f"done: {n}^3 {label} {precision} row_chunk={chunk}: "
+                          f"{row['s_per_step']:.3f} s/step", flush=True)
+                    write_json("box3d", {"machine": machine(), "n_side": args.n,
+                                         "steps": args.steps, "repeats": args.repeats,
+                                         "rows": rows})
     peers = [
         {"case": "JAX-SPH (issue figure)", "precision": "f64", "particles": 32768,
          "neighbours": 57, "slots": 0, "s_per_step": 1.02, "steps_per_s": 1 / 1.02,
@@ -69,11 +78,13 @@ def main() -> None:
          "neighbours": 57, "slots": 0, "s_per_step": 0.49, "steps_per_s": 1 / 0.49,
          "particle_steps_per_s": 6.7e4, "pairs_per_s": 6.7e4 * 57, "compile_s": np.nan},
     ]
-    cols = [("case", "case", ""), ("precision", "prec", ""), ("particles", "N", "d"),
+    cols = [("case", "case", ""), ("precision", "prec", ""), ("row_chunk", "chunk", "d"),
+            ("particles", "N", "d"),
             ("neighbours", "nbrs in 2h", ".1f"), ("slots", "list slots", ".1f"),
             ("s_per_step", "s/step", ".3f"), ("steps_per_s", "steps/s", ".2f"),
             ("particle_steps_per_s", "particle-steps/s", ".3e"),
-            ("pairs_per_s", "pairs/s", ".3e"), ("compile_s", "compile s", ".1f")]
+            ("pairs_per_s", "pairs/s", ".3e"), ("speedup", "x chunk 0", ".2f"),
+            ("compile_s", "compile s", ".1f")]
     print(table(rows + peers, cols))
     path = write_json("box3d", {"machine": machine(), "n_side": args.n, "steps": args.steps,
                                 "repeats": args.repeats, "rows": rows, "peers": peers})

@@ -1,13 +1,18 @@
 """Where jaxsph keeps what it can reuse between runs: relaxed glasses and compiled steps.
 
 ``$JAXSPH_CACHE`` if set, else ``$XDG_CACHE_HOME/jaxsph`` (``~/.cache/jaxsph`` where that is
-unset). With ``JAXSPH_COMPILE_CACHE=1`` the command line turns on JAX's persistent
-compilation cache there (``xla/``), so that a second run of a scene, or a run that
-re-allocates its neighbour list to a size seen before, loads its compiled chunk instead of
-compiling it again (Sedov 32^2: 37 s -> 15.5 s here). It is off by default: jax 0.10.1's CPU
-loader prints a long machine-feature warning for every cached program it loads, even on the
-machine that wrote it. In Python, call :func:`enable_compilation_cache` yourself (it changes
-JAX's global configuration, so importing jaxsph does not).
+unset). The command line turns on JAX's persistent compilation cache there (``xla/``) by
+default, so that a second run of a scene, or a run that re-allocates its neighbour list to a
+size seen before, loads its compiled programs instead of compiling them again;
+``JAXSPH_COMPILE_CACHE=0`` or ``--no-compile-cache`` turns it off. In Python, call
+:func:`enable_compilation_cache` yourself (it changes JAX's global configuration, so
+importing jaxsph does not).
+
+jax 0.10.1's CPU loader prints an error-level line for every machine feature of every cached
+program it loads (``cpu_aot_loader.cc``: tuning features such as ``+prefer-no-gather`` that
+the host's CPU description lacks), even on the machine that wrote it; the programs load and
+run correctly. The ``jaxsph`` command drops those lines, and only those, from its standard
+error (:func:`drop_loader_lines`).
 """
 
 from __future__ import annotations
@@ -40,3 +45,44 @@ def enable_compilation_cache(path: str | Path | None = None,
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return where
+
+
+LOADER_LINE = b"cpu_aot_loader.cc"
+
+
+def drop_loader_lines() -> None:
+    """Route file descriptor 2 through a pipe that forwards every line except the CPU
+    loader's feature warnings (:data:`LOADER_LINE`) to the real standard error, for the rest
+    of the process (the command line's entry point calls it; a library must not). At exit the
+    pipe is closed and drained, so nothing written before is lost."""
+    import atexit
+    import sys
+    import threading
+
+    try:
+        real = os.dup(2)
+        read, write = os.pipe()
+    except OSError:
+        return
+    sys.stderr.flush()
+    os.dup2(write, 2)
+    os.close(write)
+
+    def pump():
+        with os.fdopen(read, "rb") as src, os.fdopen(real, "wb", buffering=0) as dst:
+            for line in src:
+                if LOADER_LINE not in line:
+                    dst.write(line)
+
+    thread = threading.Thread(target=pump, name="jaxsph-stderr", daemon=True)
+    thread.start()
+
+    def close():
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os.dup2(os.dup(real), 2)  # the pipe's last writer closes: the pump sees its end
+        thread.join(timeout=5.0)
+
+    atexit.register(close)

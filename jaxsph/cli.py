@@ -367,7 +367,31 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--vtu", action="store_true",
                    help="VTU files (meshio) and a .pvd time series, DIR/frames.pvd")
     sub.add_parser("scenes", help="list the scenes and their parameters")
+    for cmd in sub.choices.values():
+        cmd.add_argument("--no-compile-cache", action="store_true",
+                         help="do not keep or load compiled programs in the persistent "
+                         "cache (on by default, in $XDG_CACHE_HOME/jaxsph/xla or "
+                         "~/.cache/jaxsph/xla; JAXSPH_COMPILE_CACHE=0 does the same)")
     return p
+
+
+def compile_cache_on(args) -> bool:
+    """The persistent compilation cache is on unless ``--no-compile-cache`` is given or
+    ``JAXSPH_COMPILE_CACHE`` is ``0`` (or ``off``, ``false``, ``no``)."""
+    env = os.environ.get("JAXSPH_COMPILE_CACHE", "1").strip().lower()
+    return not getattr(args, "no_compile_cache", False) and env not in ("0", "off", "false",
+                                                                          "no")
+
+
+def entry() -> int:
+    """The ``jaxsph`` command: :func:`main` with the CPU loader's warnings about cached
+    programs dropped from standard error (see :mod:`jaxsph.cache`)."""
+    if os.environ.get("JAXSPH_COMPILE_CACHE", "1").strip().lower() not in ("0", "off",
+                                                                            "false", "no"):
+        from jaxsph.cache import drop_loader_lines
+
+        drop_loader_lines()
+    return main()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -379,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     from jaxsph.tuning import TuneError
 
     import_s = jaxsph.IMPORT_SECONDS + (time.perf_counter() - t0)
-    if os.environ.get("JAXSPH_COMPILE_CACHE", "0") == "1":
+    if compile_cache_on(args):
         from jaxsph.cache import enable_compilation_cache
 
         enable_compilation_cache()
@@ -404,4 +428,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())

@@ -83,6 +83,7 @@ CELLS_FULL = 2  # a cell holds more particles than its capacity
 LARGE_FULL = 4  # more large-reach particles than the large set holds
 EXTRA_FULL = 16  # more rows than M need slots beyond K
 # (32 is COMPACT_FULL of jaxsph.pairs.)
+SUPPORT_FULL = 64  # a row has more pairs inside its supports than in_support slots
 
 
 def round_capacity(x: float, minimum: int = 4) -> int:
@@ -232,6 +233,11 @@ class NeighborSearch:
         ghost_capacity: per wall image, rows of near-wall particles (see :mod:`jaxsph.pairs`).
         compact: pairs of the compacted block the physics passes run on (0: none; they run
             on the list's blocks).
+        in_support: where the real rows come in chunks (``Physics.row_chunk``), the slots a
+            row keeps for the passes after the h solve: each CALCFORCE gathers, once, every
+            row's listed pairs inside their supports at the solved h (``r_ab < support *
+            max(h_a, h_b)``; the only pairs any of those passes sums) into this many slots,
+            ``SUPPORT_FULL`` where a row has more (0: the passes run on all K slots).
     """
 
     physics: Physics
@@ -244,6 +250,7 @@ class NeighborSearch:
     transposed: int = 0
     ghost_capacity: tuple[int, ...] = field(default=())
     compact: int = 0
+    in_support: int = 0
 
     @property
     def large_capacity(self) -> int:
@@ -736,6 +743,16 @@ def _host_compact_count(physics: Physics, pos: np.ndarray, h: np.ndarray, margin
     return int(np.sum(np.sum(d * d, axis=1) < lim * lim))
 
 
+def _host_support_need(physics: Physics, pos: np.ndarray, h: np.ndarray, a: np.ndarray,
+                       b: np.ndarray, n: int) -> int:
+    """Host: the most pairs ``(a, b)`` of one row inside ``support * max(h_a, h_b)``."""
+    d = _host_displacement(physics, pos, a, b)
+    c = physics.kernel_obj.support * np.asarray(h, np.float64)
+    lim = np.maximum(c[a], c[b])
+    inside = np.sum(d * d, axis=1) < lim * lim
+    return int(np.bincount(a[inside], minlength=n).max()) if inside.any() else 0
+
+
 # "auto" compacts the pairs for the physics passes where the list's slots exceed the
 # compacted buffer by this factor. Measured here (2-D, f64, CALCFORCE on one state): the
 # compaction costs about a quarter of a dense pass over the list's slots, and a flat pass
@@ -942,6 +959,18 @@ def allocate(physics: Physics, position: Array, h: Array,
         slots = n * search.capacity + search.extra_rows * search.extra_capacity
         if settings.compact == "on" or prev_c or slots > COMPACT_WHEN * size:
             search = replace(search, compact=int(size))
+    chunked = physics.row_chunk and n > physics.row_chunk
+    if chunked and not search.compact:
+        # Each row's pairs inside the supports at the state's own h, with the headroom of
+        # every buffer (a lattice's 56 pairs become up to about 70 as it disorders).
+        inside = max(_host_support_need(physics, p, q, a, b, n)
+                     for (p, q), (a, b) in zip(states, pairs, strict=True))
+        prev_s = previous.in_support if keep else 0
+        need_s = inside * mult + 2
+        size = (settle(need_s, prev_s, SUPPORT_FULL, 1.5, 1.1) if prev_s
+                else round_capacity(need_s))
+        if size <= 0.85 * search.capacity or prev_s:
+            search = replace(search, in_support=int(min(size, search.capacity)))
     pos_j, h_j = jnp.asarray(position), jnp.asarray(h)
     lists = [_host_list(search, a, b, n) for a, b in pairs]
     idx, extra_rows, extra_idx, counts = lists[0]

@@ -40,6 +40,7 @@ from jax import Array
 
 from .boundary import wall_images
 from .neighbors import NeighborList, NeighborSearch, make_space
+from .state import Physics
 
 GHOSTS_FULL = 8  # more near-wall particles than a ghost block holds
 COMPACT_FULL = 32  # more pairs within their supports than the compacted block holds
@@ -105,6 +106,95 @@ class PairBlock(eqx.Module):
             out.append(t + summed[:, at:at + c.shape[1]].reshape(t.shape))
             at += c.shape[1]
         return tuple(out)
+
+
+class RowChunks(eqx.Module):
+    """The real block, evaluated ``chunk`` rows at a time (``Physics.row_chunk``).
+
+    A pass over the real pairs only keeps per-row sums, but evaluated over all n rows at
+    once each of its element-wise steps writes an ``[n, K(, dim)]`` array to memory and reads
+    it back (on the 32^3 box XLA counts about 4 GB moved per force evaluation). Here every
+    pass maps (``lax.map``) over chunks of rows, each chunk taking its geometry from the
+    positions and its neighbours' fields by gather, so that a chunk's intermediates stay in
+    cache; the h solve runs each chunk's Newton steps on that chunk's geometry, and the
+    later passes run on each row's pairs inside the supports alone (:meth:`in_supports`).
+    Measured on the 32^3 box inside the step's loop (float64): a force evaluation took
+    136 ms over all rows at once, 97 ms in chunks of 1024 rows (float32: 78 and 76 ms). The
+    sums are the same per row; only the order in which XLA fuses them can move the last
+    bit.
+
+    ``map(fn)`` calls ``fn`` on each chunk as a :class:`PairBlock` whose ``rows`` are the
+    chunk's particles (padded with ``n`` past the last one) and returns its per-row outputs
+    for all ``n`` rows in order, so a pass written for a block with rows (a wall's ghosts,
+    the long rows' further slots) runs on it unchanged.
+    """
+
+    position: Array
+    idx: Array
+    physics: Physics = eqx.field(static=True)
+    chunk: int = eqx.field(static=True)
+
+    rows = None  # all particles, in order
+    all_rows = True
+
+    def map(self, fn):
+        n, K = self.idx.shape
+        B = min(self.chunk, n)
+        C = -(-n // B)
+        idx = self.idx
+        if C * B > n:
+            idx = jnp.concatenate([idx, jnp.full((C * B - n, K), n, idx.dtype)])
+        rows = jnp.arange(C * B, dtype=jnp.int32).reshape(C, B)
+        displacement, _ = make_space(self.physics)
+
+        def one(chunk):
+            r, j = chunk
+            return fn(pair_geometry(self.position, j, displacement, rows=r))
+
+        out = jax.lax.map(one, (rows, idx.reshape(C, B, K)))
+        return jax.tree.map(lambda o: o.reshape((C * B,) + o.shape[2:])[:n], out)
+
+    def in_supports(self, h: Array, size: int) -> tuple[RowChunks, Array]:
+        """``(chunks, overflow)``: the same rows with only their pairs inside the supports
+        at ``h`` (``r_ab < support * max(h_a, h_b)``, in list order) in ``size`` slots each,
+        and ``SUPPORT_FULL`` where a row has more. Every pass after the h solve sums kernel
+        terms that vanish outside both supports, so its sums are unchanged; it runs on
+        fewer slots (on a 3-D lattice 64 for the list's 112)."""
+        from .neighbors import SUPPORT_FULL
+
+        n = self.idx.shape[0]
+        support = self.physics.kernel_obj.support
+        h = jax.lax.stop_gradient(h)
+        x = jax.lax.stop_gradient(self.position)
+        chunks = RowChunks(x, self.idx, self.physics, self.chunk)
+
+        def keep(blk):
+            i = blk.row_index(n)
+            lim = support * jnp.maximum(h[i][:, None], h[blk.idx])
+            ok = blk.mask & (blk.r < lim)
+            at = jnp.cumsum(ok, axis=1, dtype=jnp.int32) - 1
+            slot = jnp.where(ok & (at < size), at, size)
+            rows = jnp.arange(ok.shape[0])[:, None]
+            cols = jnp.full((ok.shape[0], size + 1), n, self.idx.dtype).at[rows, slot].set(
+                jnp.where(ok, blk.idx, n).astype(self.idx.dtype), mode="drop")
+            return cols[:, :size], jnp.sum(ok, axis=1, dtype=jnp.int32)
+
+        idx, count = chunks.map(keep)
+        overflow = jnp.where(jnp.max(count) > size, SUPPORT_FULL, 0).astype(jnp.int32)
+        return RowChunks(self.position, idx, self.physics, self.chunk), overflow
+
+    def scatter_many(self, totals: tuple, per_rows: tuple) -> tuple:
+        """``totals`` plus the per-row values of :meth:`map` (one per particle)."""
+        return tuple(t + v for t, v in zip(totals, per_rows, strict=True))
+
+
+def sum_rows(blocks, fn, totals: tuple) -> tuple:
+    """``totals`` (``[n, ...]`` each) plus, for every block, ``fn(block)``'s per-row values
+    (a tuple like ``totals``) added at the block's rows."""
+    for blk in blocks:
+        totals = blk.scatter_many(totals, blk.map(fn) if isinstance(blk, RowChunks)
+                                  else fn(blk))
+    return totals
 
 
 def safe_norm(dr: Array) -> Array:
@@ -271,7 +361,8 @@ def compact_block(position: Array, nbrs: NeighborList,
 def make_pairs(position: Array, nbrs: NeighborList,
                search: NeighborSearch) -> tuple[tuple[PairBlock, ...], Array]:
     """``(blocks, overflow bits)``: the real pairs (the compacted block where
-    ``search.compact`` is set; otherwise every row's first K neighbours, then the long rows'
+    ``search.compact`` is set; otherwise every row's first K neighbours, in row chunks of
+    ``physics.row_chunk`` where there are more particles than that, then the long rows'
     further ones), then the ghost block of the walls."""
     overflow = jnp.asarray(0, jnp.int32)
     if search.compact:
@@ -279,7 +370,11 @@ def make_pairs(position: Array, nbrs: NeighborList,
         blocks = [blk]
     else:
         displacement, _ = make_space(search.physics)
-        blocks = [pair_geometry(position, nbrs.idx, displacement)]
+        chunk = search.physics.row_chunk
+        if chunk and position.shape[0] > chunk:
+            blocks = [RowChunks(position, nbrs.idx, search.physics, chunk)]
+        else:
+            blocks = [pair_geometry(position, nbrs.idx, displacement)]
         if nbrs.extra_rows.shape[0]:
             blocks.append(pair_geometry(position, nbrs.extra_idx, displacement,
                                         nbrs.extra_rows))

@@ -159,6 +159,9 @@ class Physics:
         cfl: Courant factor C_cfl (SPEC.md section 7).
         force_cfl: the force-criterion factor C_f.
         precision: "f64" (reference) or "f32" (speed option); arrays are cast to it.
+        row_chunk: the passes over the real pairs run this many particles (rows) at a time
+            where there are more (:class:`jaxsph.pairs.RowChunks`; 0: all rows at once). It
+            changes speed and memory traffic, not the sums (to round-off).
     """
 
     dim: int
@@ -178,6 +181,7 @@ class Physics:
     cfl: float = 0.3
     force_cfl: float = 0.25
     precision: str = "f64"
+    row_chunk: int = 1024
 
     @property
     def alpha_switch(self) -> bool:
@@ -222,6 +226,9 @@ class Physics:
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
         if self.precision not in ("f64", "f32"):
             raise ValueError(f"precision must be 'f64' or 'f32', got {self.precision!r}")
+        if not (isinstance(self.row_chunk, int | np.integer) and self.row_chunk >= 0):
+            raise ValueError(f"row_chunk must be an integer >= 0 (0: no chunks), got "
+                             f"{self.row_chunk!r}")
         if int(self.h_iterations) < 1:
             raise ValueError(f"h_iterations must be >= 1, got {self.h_iterations}")
 

@@ -1,6 +1,7 @@
 """The command line: outputs, scene listing, one-line errors with exit codes."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -90,3 +91,53 @@ def test_viscosity_can_be_switched_off_from_the_command_line(tmp_path):
                  "--set", "viscosity=none", "--out", str(out), "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["physics"]["viscosity"] is None
+
+
+def _cli(args, env, timeout=300):
+    return subprocess.run([sys.executable, "-m", "jaxsph.cli", *args], env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
+    """On by default under $XDG_CACHE_HOME/jaxsph/xla: a second run finds every program
+    it keeps there (no new entries), prints none of the CPU loader's warnings and ends in
+    the same state; --no-compile-cache keeps nothing, and errors still reach stderr."""
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg")}
+    env.pop("JAXSPH_COMPILE_CACHE", None)
+    env.pop("JAXSPH_CACHE", None)
+    run = ["run", "sod", "--n", "120", "--t-end", "0.02", "--quiet"]
+    first = _cli(run + ["--out", str(tmp_path / "a")], env)
+    assert first.returncode == 0, first.stderr
+    cache = tmp_path / "xdg" / "jaxsph" / "xla"
+    kept = sorted(p.name for p in cache.iterdir())
+    assert kept
+    second = _cli(run + ["--out", str(tmp_path / "b")], env)
+    assert second.returncode == 0, second.stderr
+    assert sorted(p.name for p in cache.iterdir()) == kept
+    assert "cpu_aot_loader" not in second.stderr and "machine feature" not in second.stderr
+    with h5py.File(tmp_path / "a" / "final.h5") as a, h5py.File(tmp_path / "b" / "final.h5") as b:
+        for k in ("position", "velocity", "internal_energy"):
+            np.testing.assert_array_equal(a[k][:], b[k][:])
+    env_off = {**env, "XDG_CACHE_HOME": str(tmp_path / "off")}
+    off = _cli(run + ["--out", str(tmp_path / "c"), "--no-compile-cache"], env_off)
+    assert off.returncode == 0, off.stderr
+    assert not (tmp_path / "off" / "jaxsph" / "xla").exists()
+    bad = _cli(["run", "sod", "--set", "p_right=-0.1", "--out", str(tmp_path / "d")], env)
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == "jaxsph: error: p_right must be >= 0, got -0.1"
+
+
+def test_the_compile_cache_switch():
+    from types import SimpleNamespace
+
+    from jaxsph.cli import compile_cache_on
+
+    on, off = SimpleNamespace(no_compile_cache=False), SimpleNamespace(no_compile_cache=True)
+    old = os.environ.pop("JAXSPH_COMPILE_CACHE", None)
+    try:
+        assert compile_cache_on(on) and not compile_cache_on(off)
+        for value, want in (("0", False), ("off", False), ("1", True), ("yes", True)):
+            os.environ["JAXSPH_COMPILE_CACHE"] = value
+            assert compile_cache_on(on) is want
+    finally:
+        os.environ["JAXSPH_COMPILE_CACHE"] = old if old is not None else "0"

@@ -21,10 +21,10 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..kernels import Kernel
-from ..pairs import PairBlock
+from ..pairs import PairBlock, RowChunks, sum_rows
 from ..state import Physics
 
-Blocks = tuple[PairBlock, ...]
+Blocks = tuple[PairBlock | RowChunks, ...]
 IMPLICIT = True  # implicit-function adjoint of the h solve (False: unrolled Newton; for benchmarks)
 
 
@@ -47,15 +47,52 @@ class DensityResult(eqx.Module):
 def _own_sums(blocks: Blocks, mass: Array, h: Array, kernel: Kernel, dim: int):
     """(sum_b m_b W(r_ab,h_a), sum_b m_b dW/dh(r_ab,h_a)) with the self term, ``[n]`` each."""
     zero = jnp.zeros_like(h)
-    rho = mass * kernel.w(zero, h, dim)
-    drho_dh = mass * kernel.dw_dh(zero, h, dim)
-    for blk in blocks:
+
+    def rows(blk):
         mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
         ha = blk.gather_rows(h)[:, None]
-        rho, drho_dh = blk.scatter_many(
-            (rho, drho_dh), (jnp.sum(mb * kernel.w(blk.r, ha, dim), axis=1),
-                             jnp.sum(mb * kernel.dw_dh(blk.r, ha, dim), axis=1)))
-    return rho, drho_dh
+        return (jnp.sum(mb * kernel.w(blk.r, ha, dim), axis=1),
+                jnp.sum(mb * kernel.dw_dh(blk.r, ha, dim), axis=1))
+
+    return sum_rows(blocks, rows, (mass * kernel.w(zero, h, dim),
+                                   mass * kernel.dw_dh(zero, h, dim)))
+
+
+def _newton_solve(sums, mass: Array, h0: Array, physics: Physics,
+                  iterations: int) -> tuple[Array, Array, Array, Array]:
+    """The solve of :func:`solve_smoothing_length` for the rows that ``sums(h) -> (rho,
+    drho_dh)`` sums over (``mass`` and ``h0`` are those rows'); returns ``(h, rho, drho_dh,
+    relative residual)``, each per row."""
+    dim, eta = physics.dim, physics.eta_h
+
+    def target(h):
+        return mass * (eta / h) ** dim
+
+    def newton(h, _):
+        rho, drho_dh = sums(h)
+        g = rho - target(h)
+        dg = drho_dh + dim * target(h) / h
+        step = jnp.where(dg > 0, g / jnp.where(dg > 0, dg, 1.0), 0.0)
+        h_new = jnp.clip(h - step, 0.5 * h, 2.0 * h)
+        return h_new, None
+
+    def residual_of(h):
+        return sums(h)[0] - target(h)
+
+    def solve(_, start):
+        return jax.lax.scan(newton, start, None, length=iterations)[0]
+
+    def tangent_solve(linear, rhs):
+        # d(residual_a)/d(h_b) is diagonal (own-h sums): its diagonal is linear(ones).
+        diag = linear(jnp.ones_like(rhs))
+        return jnp.where(diag > 0, rhs / jnp.where(diag > 0, diag, 1.0), 0.0)
+
+    if IMPLICIT:
+        h = jax.lax.custom_root(residual_of, h0, solve, tangent_solve)
+    else:
+        h, _ = jax.lax.scan(newton, h0, None, length=iterations)
+    rho, drho_dh = sums(h)
+    return h, rho, drho_dh, jnp.abs(rho - target(h)) / rho
 
 
 def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physics,
@@ -70,41 +107,35 @@ def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physi
     solve's residual; with :data:`IMPLICIT` False the Newton steps are differentiated as
     unrolled (kept for the gradient benchmark).
 
+    The sums are own-h, so each particle's solve needs only its own row of pairs. Where the
+    real pairs are the only block and come in row chunks (:class:`~jaxsph.pairs.RowChunks`:
+    no walls, no long rows), each chunk runs its whole solve on its own geometry, taken once
+    (otherwise every Newton step would take it anew from memory).
+
     Returns:
         ``(h, rho, drho_dh, residual)``: ``[n]`` each and the scalar max relative residual.
     """
-    kernel, dim, eta = physics.kernel_obj, physics.dim, physics.eta_h
+    kernel, dim = physics.kernel_obj, physics.dim
     iterations = physics.h_iterations if iterations is None else iterations
+    if len(pairs) == 1 and isinstance(pairs[0], RowChunks):
+        def chunk(blk):
+            mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
+            m_row = blk.gather_rows(mass)
 
-    def target(h):
-        return mass * (eta / h) ** dim
+            def sums(h):
+                z = jnp.zeros_like(h)
+                return (m_row * kernel.w(z, h, dim)
+                        + jnp.sum(mb * kernel.w(blk.r, h[:, None], dim), axis=1),
+                        m_row * kernel.dw_dh(z, h, dim)
+                        + jnp.sum(mb * kernel.dw_dh(blk.r, h[:, None], dim), axis=1))
 
-    def newton(h, _):
-        rho, drho_dh = _own_sums(pairs, mass, h, kernel, dim)
-        g = rho - target(h)
-        dg = drho_dh + dim * target(h) / h
-        step = jnp.where(dg > 0, g / jnp.where(dg > 0, dg, 1.0), 0.0)
-        h_new = jnp.clip(h - step, 0.5 * h, 2.0 * h)
-        return h_new, None
+            return _newton_solve(sums, m_row, blk.gather_rows(h0), physics, iterations)
 
-    def residual_of(h):
-        return _own_sums(pairs, mass, h, kernel, dim)[0] - target(h)
-
-    def solve(_, start):
-        return jax.lax.scan(newton, start, None, length=iterations)[0]
-
-    def tangent_solve(linear, rhs):
-        # d(residual_a)/d(h_b) is diagonal (own-h sums): its diagonal is linear(ones).
-        diag = linear(jnp.ones_like(rhs))
-        return jnp.where(diag > 0, rhs / jnp.where(diag > 0, diag, 1.0), 0.0)
-
-    if IMPLICIT:
-        h = jax.lax.custom_root(residual_of, h0, solve, tangent_solve)
+        h, rho, drho_dh, rel = pairs[0].map(chunk)
     else:
-        h, _ = jax.lax.scan(newton, h0, None, length=iterations)
-    rho, drho_dh = _own_sums(pairs, mass, h, kernel, dim)
-    residual = jnp.max(jnp.abs(rho - target(h)) / rho)
-    return h, rho, drho_dh, residual
+        h, rho, drho_dh, rel = _newton_solve(
+            lambda h: _own_sums(pairs, mass, h, kernel, dim), mass, h0, physics, iterations)
+    return h, rho, drho_dh, jnp.max(rel)
 
 
 def compute_density(pairs: Blocks, mass: Array, h: Array, physics: Physics) -> DensityResult:
@@ -119,10 +150,12 @@ def compute_density(pairs: Blocks, mass: Array, h: Array, physics: Physics) -> D
         omega = 1.0 + h / (dim * rho_own) * drho_dh
         return DensityResult(rho_own, h, omega, residual)
     zero = jnp.zeros_like(h)
-    rho = mass * kernel.w(zero, h, dim)
-    for blk in pairs:
+
+    def rows(blk):
         mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
         w_ab = 0.5 * (kernel.w(blk.r, blk.gather_rows(h)[:, None], dim)
                       + kernel.w(blk.r, h[blk.idx], dim))
-        rho = blk.scatter(rho, jnp.sum(mb * w_ab, axis=1))
+        return (jnp.sum(mb * w_ab, axis=1),)
+
+    (rho,) = sum_rows(pairs, rows, (mass * kernel.w(zero, h, dim),))
     return DensityResult(rho, h, jnp.ones_like(h), residual)

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..neighbors import NeighborList, NeighborSearch
-from ..pairs import PairBlock, make_pairs
+from ..pairs import PairBlock, RowChunks, make_pairs, sum_rows
 from ..state import Params, Physics
 from .density import compute_density
 from .eos import pressure_and_sound_speed
@@ -93,11 +93,9 @@ def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array
     analytic field to 5e-4 where the sum without Omega is 2 % off (the lattice's
     normalisation, which Omega carries)."""
     kernel, dim = physics.kernel_obj, physics.dim
-    div = jnp.zeros_like(h)
-    curl = jnp.zeros((h.shape[0], 3 if dim == 3 else 1), h.dtype)
-    for blk in blocks:
-        j = blk.idx
-        mb = jnp.where(blk.mask, mass[j], 0.0)
+
+    def rows(blk):
+        mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
         grad = blk.dr * kernel.dw_dr_over_r(blk.r, blk.gather_rows(h)[:, None], dim)[..., None]
         v_ba = blk.neighbor_velocity(velocity) - blk.gather_rows(velocity)[:, None, :]
         div_b = jnp.sum(mb * jnp.sum(v_ba * grad, axis=-1), axis=1)
@@ -107,8 +105,10 @@ def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array
             cross = jnp.cross(v_ba, grad)
         else:
             cross = jnp.zeros(v_ba.shape[:-1] + (1,), h.dtype)
-        div, curl = blk.scatter_many((div, curl),
-                                     (div_b, jnp.sum(mb[..., None] * cross, axis=1)))
+        return div_b, jnp.sum(mb[..., None] * cross, axis=1)
+
+    div, curl = sum_rows(blocks, rows, (jnp.zeros_like(h),
+                                        jnp.zeros((h.shape[0], 3 if dim == 3 else 1), h.dtype)))
     curl_norm = jnp.sqrt(jnp.sum(curl * curl, axis=-1))
     scale = rho if omega is None else rho * omega
     return div / scale, curl_norm / scale
@@ -122,16 +122,17 @@ def velocity_gradient_tensor(blocks, velocity: Array, accel: Array, mass: Array,
     ``div a`` from the same sum over the accelerations ``accel`` [n, dim] (the estimator of
     :func:`velocity_gradient`; a mirror ghost reflects both vectors)."""
     kernel, dim = physics.kernel_obj, physics.dim
-    grad_v = jnp.zeros((h.shape[0], dim, dim), h.dtype)
-    div_a = jnp.zeros_like(h)
-    for blk in blocks:
+
+    def rows(blk):
         mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
         grad = blk.dr * kernel.dw_dr_over_r(blk.r, blk.gather_rows(h)[:, None], dim)[..., None]
         v_ba = blk.neighbor_velocity(velocity) - blk.gather_rows(velocity)[:, None, :]
         a_ba = blk.neighbor_velocity(accel) - blk.gather_rows(accel)[:, None, :]
-        gv = jnp.einsum("rk,rki,rkj->rij", mb, v_ba, grad)
-        da = jnp.sum(mb * jnp.sum(a_ba * grad, axis=-1), axis=1)
-        grad_v, div_a = blk.scatter_many((grad_v, div_a), (gv, da))
+        return (jnp.einsum("rk,rki,rkj->rij", mb, v_ba, grad),
+                jnp.sum(mb * jnp.sum(a_ba * grad, axis=-1), axis=1))
+
+    grad_v, div_a = sum_rows(blocks, rows, (jnp.zeros((h.shape[0], dim, dim), h.dtype),
+                                            jnp.zeros_like(h)))
     scale = rho if omega is None else rho * omega
     return grad_v / scale[:, None, None], div_a / scale
 
@@ -186,13 +187,15 @@ def iad_matrix(blocks, mass: Array, h: Array, rho: Array,
     ``C_a^-1 = sum_b (m_b / rho_b) r_ab r_ab^T W(r_ab, h_a)`` over all pair blocks (the self
     term adds nothing). Ghosts carry their source's m, rho and h."""
     kernel, dim = physics.kernel_obj, physics.dim
-    tau = jnp.zeros((h.shape[0], dim, dim), h.dtype)
     vol = mass / rho
-    for blk in blocks:
+
+    def rows(blk):
         vb = jnp.where(blk.mask, vol[blk.idx], 0.0)
         wa = kernel.w(blk.r, blk.gather_rows(h)[:, None], dim)
         outer = blk.dr[..., :, None] * blk.dr[..., None, :]
-        (tau,) = blk.scatter_many((tau,), (jnp.sum((vb * wa)[..., None, None] * outer, axis=1),))
+        return (jnp.sum((vb * wa)[..., None, None] * outer, axis=1),)
+
+    (tau,) = sum_rows(blocks, rows, (jnp.zeros((h.shape[0], dim, dim), h.dtype),))
     return _inverse_spd(tau, dim)
 
 
@@ -355,6 +358,11 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
     blocks, overflow = jax.named_call(make_pairs, name="pairs")(position, nbrs, search)
     dens = jax.named_call(compute_density, name="density")(blocks, mass, h, physics)
     rho, h = dens.density, dens.smoothing_length
+    if search.in_support and isinstance(blocks[0], RowChunks):
+        # the passes below sum only pairs inside their supports: keep those alone
+        real, bits = jax.named_call(blocks[0].in_supports, name="in_supports")(
+            h, search.in_support)
+        blocks, overflow = (real, *blocks[1:]), overflow | bits
     P, c = pressure_and_sound_speed(rho, internal_energy, params, physics)
     switch = dalpha = alpha_loc = None
     if physics.alpha_switch and alpha is None:
@@ -389,8 +397,13 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         dedt = jnp.zeros_like(h)
         mu_max = jnp.zeros_like(h)
         for blk in blocks:
-            a, de, mu = _block_terms(blk, velocity, mass, h, rho, P, c, dens.omega, params,
-                                     physics, switch, iad, internal_energy, alpha)
+            def rows(b):
+                return _block_terms(b, velocity, mass, h, rho, P, c, dens.omega, params,
+                                    physics, switch, iad, internal_energy, alpha)
+            if isinstance(blk, RowChunks):
+                a, de, mu = blk.map(rows)
+            else:
+                a, de, mu = rows(blk)
             accel, dedt = blk.scatter_many((accel, dedt), (a, de))
             mu_max = (jnp.maximum(mu_max, mu) if blk.all_rows
                       else mu_max.at[blk.rows].max(mu, mode="drop"))
