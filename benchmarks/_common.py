@@ -67,19 +67,38 @@ def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=Non
     return compiled, state, nbrs, t_end, dt_min, time.perf_counter() - t0
 
 
-def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int):
+def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int,
+                steps: int = 0, physics=None, search=None):
     """Run a :func:`compiled_chunk` ``repeats`` times from ``state``: ``(wall seconds of each
-    run, final state, final list)``; a run that raises a status is an error."""
+    run, final state, final list, re-allocations)``. A run that overflows the neighbour
+    list is re-run, untimed for the new compilation, on a list re-allocated as the driver
+    does (when ``steps``, the chunk's, ``physics`` and ``search`` are given); any other
+    status is an error."""
     import time
 
     import jax
 
-    times, s, nb = [], state, nbrs
-    for _ in range(repeats):
+    from jaxsph.integrate import NEIGHBOR_OVERFLOW, make_chunk
+    from jaxsph.neighbors import allocate
+
+    times, s, nb, grown = [], state, nbrs, 0
+    while len(times) < repeats:
         t0 = time.perf_counter()
-        s, nb, status, *_ = compiled(s, nb, params, t_end, dt_min)
-        jax.block_until_ready(s)
-        times.append(time.perf_counter() - t0)
-        if int(status) != 0:
-            raise RuntimeError(f"benchmark run raised status {int(status)}")
-    return times, s, nb
+        out = compiled(s, nb, params, t_end, dt_min)
+        jax.block_until_ready(out[0])
+        wall = time.perf_counter() - t0
+        status, detail = int(out[2]), int(out[5])
+        if status == NEIGHBOR_OVERFLOW and search is not None and grown < 3:
+            p = out[0].particles  # the last good state of the chunk
+            search, nb = allocate(physics, p.position, p.smoothing_length, search.settings,
+                                  previous=search, grow=detail)
+            s = out[0]
+            compiled = jax.jit(make_chunk(physics, search, steps, with_observe=False)).lower(
+                s, nb, params, t_end, dt_min).compile()
+            grown += 1
+            continue
+        if status != 0:
+            raise RuntimeError(f"benchmark run raised status {status}")
+        times.append(wall)
+        s, nb = out[0], out[1]
+    return times, s, nb, grown

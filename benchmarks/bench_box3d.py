@@ -23,15 +23,19 @@ import jaxsph
 from jaxsph.neighbors import list_stats
 
 
-def measure(n: int, steps: int, repeats: int, precision: str, label: str, row_chunk: int,
+def measure(n: int, steps: int, repeats: int, precision: str, label: str, row_chunk,
             **physics_kw):
     scene = jaxsph.make_scene("uniform", dim=3, n=n, velocity_noise=0.05, **physics_kw)
-    physics = scene.physics.replace(precision=precision, row_chunk=row_chunk)
+    physics = scene.physics.replace(precision=precision)
+    if row_chunk is not None:  # None: the default
+        physics = physics.replace(row_chunk=row_chunk)
+    row_chunk = physics.row_chunk
     params = scene.params.astype(physics.dtype)
     p, search, nbrs = jaxsph.prepare(scene.particles, params, physics)
     compiled, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(p, params, physics, steps,
                                                                      search, nbrs)
-    times, s, nb = time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats)
+    times, s, nb, grown = time_chunks(compiled, state, nbrs, params, t_end, dt_min,
+                                      repeats, steps, physics, search)
     per_step = median(times) / steps
     count = p.n
     info = list_stats(search, nbrs, p.smoothing_length)
@@ -40,7 +44,7 @@ def measure(n: int, steps: int, repeats: int, precision: str, label: str, row_ch
             "neighbours": k, "slots": info["slots"], "s_per_step": per_step,
             "steps_per_s": 1.0 / per_step, "particle_steps_per_s": count / per_step,
             "pairs_per_s": count * k / per_step, "compile_s": compile_s,
-            "runs_s": times}
+            "reallocations": grown, "runs_s": times}
 
 
 def main() -> None:

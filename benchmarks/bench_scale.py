@@ -8,7 +8,7 @@ it (the host allocation of the neighbour list and the h solve), compiles a chunk
 median time per particle-step. Usage::
 
     python benchmarks/bench_scale.py [--sides 22 46 100] [--steps 5] [--repeats 3]
-        [--row-chunk 1024] [--precision f64]
+        [--row-chunk N] [--precision f64]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 from _common import machine, median, table, write_json
 
 
-def child(side: int, steps: int, repeats: int, row_chunk: int, precision: str) -> dict:
+def child(side: int, steps: int, repeats: int, row_chunk: int | None, precision: str) -> dict:
     import resource
 
     from _common import compiled_chunk, time_chunks
@@ -32,8 +32,8 @@ def child(side: int, steps: int, repeats: int, row_chunk: int, precision: str) -
     from jaxsph.neighbors import list_stats
 
     t0 = time.perf_counter()
-    scene = jaxsph.make_scene("uniform", dim=3, n=side, velocity_noise=0.05,
-                              row_chunk=row_chunk)
+    kw = {} if row_chunk is None else {"row_chunk": row_chunk}
+    scene = jaxsph.make_scene("uniform", dim=3, n=side, velocity_noise=0.05, **kw)
     physics = scene.physics.replace(precision=precision)
     params = scene.params.astype(physics.dtype)
     p, search, nbrs = jaxsph.prepare(scene.particles, params, physics)
@@ -41,13 +41,16 @@ def child(side: int, steps: int, repeats: int, row_chunk: int, precision: str) -
     rss_prepare = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     compiled, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(p, params, physics,
                                                                      steps, search, nbrs)
-    times, s, nb = time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats)
+    times, s, nb, grown = time_chunks(compiled, state, nbrs, params, t_end, dt_min,
+                                      repeats, steps, physics, search)
     info = list_stats(search, nbrs, p.smoothing_length)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     per_step = median(times) / steps
-    return {"side": side, "particles": p.n, "precision": precision, "row_chunk": row_chunk,
+    return {"side": side, "particles": p.n, "precision": precision,
+            "row_chunk": physics.row_chunk,
             "slots": info["slots"], "neighbours": info["real_mean"],
-            "builds": int(nb.builds - nbrs.builds), "prepare_s": prepare_s,
+            "builds": int(nb.builds - nbrs.builds) if not grown else None,
+            "reallocations": grown, "prepare_s": prepare_s,
             "compile_s": compile_s, "s_per_step": per_step,
             "us_per_particle_step": 1e6 * per_step / p.n, "peak_rss_bytes": rss,
             "rss_after_prepare_bytes": rss_prepare, "bytes_per_particle": rss / p.n,
@@ -59,7 +62,7 @@ def main() -> None:
     ap.add_argument("--sides", type=int, nargs="+", default=[22, 46, 100])
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--row-chunk", type=int, default=1024)
+    ap.add_argument("--row-chunk", type=int, default=None, help="default: the physics'")
     ap.add_argument("--precision", default="f64")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -71,8 +74,9 @@ def main() -> None:
     for side in args.sides:
         proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child",
                                str(side), "--steps", str(args.steps), "--repeats",
-                               str(args.repeats), "--row-chunk", str(args.row_chunk),
-                               "--precision", args.precision],
+                               str(args.repeats), "--precision", args.precision]
+                              + ([] if args.row_chunk is None
+                                 else ["--row-chunk", str(args.row_chunk)]),
                               capture_output=True, text=True)
         if proc.returncode != 0:
             print(f"{side}^3 failed:\n{proc.stderr[-2000:]}", flush=True)

@@ -83,7 +83,6 @@ CELLS_FULL = 2  # a cell holds more particles than its capacity
 LARGE_FULL = 4  # more large-reach particles than the large set holds
 EXTRA_FULL = 16  # more rows than M need slots beyond K
 # (32 is COMPACT_FULL of jaxsph.pairs.)
-SUPPORT_FULL = 64  # a row has more pairs inside its supports than in_support slots
 
 
 def round_capacity(x: float, minimum: int = 4) -> int:
@@ -233,11 +232,6 @@ class NeighborSearch:
         ghost_capacity: per wall image, rows of near-wall particles (see :mod:`jaxsph.pairs`).
         compact: pairs of the compacted block the physics passes run on (0: none; they run
             on the list's blocks).
-        in_support: where the real rows come in chunks (``Physics.row_chunk``), the slots a
-            row keeps for the passes after the h solve: each CALCFORCE gathers, once, every
-            row's listed pairs inside their supports at the solved h (``r_ab < support *
-            max(h_a, h_b)``; the only pairs any of those passes sums) into this many slots,
-            ``SUPPORT_FULL`` where a row has more (0: the passes run on all K slots).
     """
 
     physics: Physics
@@ -250,7 +244,6 @@ class NeighborSearch:
     transposed: int = 0
     ghost_capacity: tuple[int, ...] = field(default=())
     compact: int = 0
-    in_support: int = 0
 
     @property
     def large_capacity(self) -> int:
@@ -435,6 +428,33 @@ def _level_rows(search: NeighborSearch, position: Array, reach: Array, cl, large
 
 
 
+# The build tests every row's candidates at once up to this many (n times 3^dim times the
+# cell capacity), and in row chunks beyond. All at once it holds several arrays of that
+# many entries (a displacement each: 24 bytes an entry in float64); in chunks it is slower
+# inside the step's loop (measured on the 32^3 box, 10.6 M candidates: a rebuild took
+# 0.36 s at once, 0.49 s in chunks of 4096 rows).
+_BUILD_AT_ONCE = 1 << 24
+
+
+def _row_chunks(small, n: int, K: int, width: int, chunk: int) -> tuple[Array, Array]:
+    """``(counts [n], idx [n, K])`` of the small rows: ``small(rows) -> (ok, cand)`` with
+    ``width`` candidates a row, each row's first K valid candidates in candidate order,
+    ``chunk`` rows at a time (``Physics.row_chunk``) where there are more than
+    :data:`_BUILD_AT_ONCE` candidates, else all at once."""
+
+    def rows_of(r):
+        ok, cand = small(r)
+        return (jnp.sum(ok, axis=1, dtype=jnp.int32),
+                _kth(jnp.cumsum(ok, axis=1, dtype=jnp.int32), cand, 0, K, n))
+
+    if not chunk or n <= chunk or n * width <= _BUILD_AT_ONCE:
+        return rows_of(jnp.arange(n, dtype=jnp.int32))
+    C = -(-n // chunk)
+    rows = jnp.arange(C * chunk, dtype=jnp.int32).reshape(C, chunk)
+    counts, idx = jax.lax.map(rows_of, rows)
+    return counts.reshape(-1)[:n], idx.reshape(-1, K)[:n]
+
+
 def _level_of(search: NeighborSearch, reach, xp=np):
     """Each particle's level (0: small, j + 1: level j of ``search.large``) from its
     reach; ``xp`` is numpy (host sizing) or jax.numpy (the compiled build), which assign
@@ -477,22 +497,30 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
         small_rows = (ok, cand)
     else:
         cl = _cell_list(grid, position)
-        cand, cell_overflow = _cell_candidates(grid, position, dim, cl=cl)
-        bits = bits | jnp.where(cell_overflow, CELLS_FULL, 0)
+        bits = bits | jnp.where(cl.did_buffer_overflow, CELLS_FULL, 0)
         levels = search.large
         if levels:
             cs = grid.cell_size
             is_large = reach > cs
             n_large = jnp.sum(is_large).astype(jnp.int32)
             flag = jnp.concatenate([is_large, jnp.zeros(1, bool)])
-            cand = jnp.where(flag[cand], n, cand)  # large ones come by transposition
         else:  # a reach past the cells would miss pairs: the host adds a large set
             bits = bits | jnp.where(jnp.any(reach > grid.cell_size), LARGE_FULL, 0)
-        ok = _select(search, position, reach, rows, cand)
-        if levels:
-            ok = ok & ~is_large[:, None]
-        counts = jnp.sum(ok, axis=1, dtype=jnp.int32)
-        small_rows = (ok, cand)
+
+        def small(r):
+            """``(ok, cand)`` of the rows ``r``: their 3^dim cells' particles, the large
+            ones left out (they come by transposition)."""
+            cand, _ = _cell_candidates(grid, position, dim, rows=r, cl=cl)
+            if levels:
+                cand = jnp.where(flag[cand], n, cand)
+            ok = _select(search, position, reach, r, cand)
+            if levels:
+                ok = ok & ~flag[jnp.minimum(r, n)][:, None]
+            return ok, cand
+
+        counts, idx = _row_chunks(small, n, K, 3 ** dim * grid.capacity,
+                                  search.physics.row_chunk)
+        small_rows = small
         if levels:
             # Level of every particle (0: small, j + 1: level j; padding: past all). A row
             # of level j lists its candidates of levels <= j + 1 directly and gives the pair
@@ -531,9 +559,10 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     # Small rows: their own pairs come first in each row, in candidate order, read off the
     # running count of each row (a gather: much cheaper here than scattering every
     # candidate). Large rows and transposed pairs are few: they are scattered on top.
-    ok, cand = small_rows
-    running = jnp.cumsum(ok, axis=1, dtype=jnp.int32)
-    idx = _kth(running, cand, 0, K, n)
+    if grid is None:
+        ok, cand = small_rows
+        running = jnp.cumsum(ok, axis=1, dtype=jnp.int32)
+        idx = _kth(running, cand, 0, K, n)
     long_rows = counts > K
     bits = bits | jnp.where(jnp.sum(long_rows) > M, EXTRA_FULL, 0)
     if own is not None:  # the large rows' own pairs, already compacted in rank order
@@ -546,7 +575,11 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     if M:
         extra_rows = jnp.nonzero(long_rows, size=M, fill_value=n)[0].astype(jnp.int32)
         rows_c = jnp.minimum(extra_rows, n - 1)
-        extra_idx = _kth(running[rows_c], cand[rows_c], K, K2, n)
+        if grid is None:
+            extra_idx = _kth(running[rows_c], cand[rows_c], K, K2, n)
+        else:  # the long rows' candidates again (they are few)
+            ok_e, cand_e = small_rows(rows_c)
+            extra_idx = _kth(jnp.cumsum(ok_e, axis=1, dtype=jnp.int32), cand_e, K, K2, n)
         extra_idx = jnp.where((extra_rows < n)[:, None], extra_idx, n)
         where = jnp.full(n + 1, M, jnp.int32).at[extra_rows].set(
             jnp.arange(M, dtype=jnp.int32), mode="drop")
@@ -741,16 +774,6 @@ def _host_compact_count(physics: Physics, pos: np.ndarray, h: np.ndarray, margin
     c = physics.kernel_obj.support * margin * np.asarray(h, np.float64)
     lim = np.maximum(c[a], c[b])
     return int(np.sum(np.sum(d * d, axis=1) < lim * lim))
-
-
-def _host_support_need(physics: Physics, pos: np.ndarray, h: np.ndarray, a: np.ndarray,
-                       b: np.ndarray, n: int) -> int:
-    """Host: the most pairs ``(a, b)`` of one row inside ``support * max(h_a, h_b)``."""
-    d = _host_displacement(physics, pos, a, b)
-    c = physics.kernel_obj.support * np.asarray(h, np.float64)
-    lim = np.maximum(c[a], c[b])
-    inside = np.sum(d * d, axis=1) < lim * lim
-    return int(np.bincount(a[inside], minlength=n).max()) if inside.any() else 0
 
 
 # "auto" compacts the pairs for the physics passes where the list's slots exceed the
@@ -959,18 +982,6 @@ def allocate(physics: Physics, position: Array, h: Array,
         slots = n * search.capacity + search.extra_rows * search.extra_capacity
         if settings.compact == "on" or prev_c or slots > COMPACT_WHEN * size:
             search = replace(search, compact=int(size))
-    chunked = physics.row_chunk and n > physics.row_chunk
-    if chunked and not search.compact:
-        # Each row's pairs inside the supports at the state's own h, with the headroom of
-        # every buffer (a lattice's 56 pairs become up to about 70 as it disorders).
-        inside = max(_host_support_need(physics, p, q, a, b, n)
-                     for (p, q), (a, b) in zip(states, pairs, strict=True))
-        prev_s = previous.in_support if keep else 0
-        need_s = inside * mult + 2
-        size = (settle(need_s, prev_s, SUPPORT_FULL, 1.5, 1.1) if prev_s
-                else round_capacity(need_s))
-        if size <= 0.85 * search.capacity or prev_s:
-            search = replace(search, in_support=int(min(size, search.capacity)))
     pos_j, h_j = jnp.asarray(position), jnp.asarray(h)
     lists = [_host_list(search, a, b, n) for a, b in pairs]
     idx, extra_rows, extra_idx, counts = lists[0]

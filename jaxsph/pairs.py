@@ -112,16 +112,15 @@ class RowChunks(eqx.Module):
     """The real block, evaluated ``chunk`` rows at a time (``Physics.row_chunk``).
 
     A pass over the real pairs only keeps per-row sums, but evaluated over all n rows at
-    once each of its element-wise steps writes an ``[n, K(, dim)]`` array to memory and reads
-    it back (on the 32^3 box XLA counts about 4 GB moved per force evaluation). Here every
-    pass maps (``lax.map``) over chunks of rows, each chunk taking its geometry from the
-    positions and its neighbours' fields by gather, so that a chunk's intermediates stay in
-    cache; the h solve runs each chunk's Newton steps on that chunk's geometry, and the
-    later passes run on each row's pairs inside the supports alone (:meth:`in_supports`).
-    Measured on the 32^3 box inside the step's loop (float64): a force evaluation took
-    136 ms over all rows at once, 97 ms in chunks of 1024 rows (float32: 78 and 76 ms). The
-    sums are the same per row; only the order in which XLA fuses them can move the last
-    bit.
+    once each of its element-wise steps holds an ``[n, K(, dim)]`` array: at 10^6
+    particles in 3-D several GB each. Here every pass maps (``lax.map``) over chunks of
+    rows, each chunk taking its geometry from the positions and its neighbours' fields by
+    gather, so that a pass holds a chunk's intermediates only; the h solve runs each chunk's
+    Newton steps on that chunk's geometry. This bounds memory, not time: inside the step's
+    loop, on the 32^3 box, a force evaluation took about as long either way (measured here,
+    float64: 181 ms over all rows at once, 170-178 ms in chunks of 1024-4096 rows; float32
+    116 ms against 135-164 ms). The sums are the same per row; only the order in which XLA
+    fuses them can move the last bit.
 
     ``map(fn)`` calls ``fn`` on each chunk as a :class:`PairBlock` whose ``rows`` are the
     chunk's particles (padded with ``n`` past the last one) and returns its per-row outputs
@@ -153,35 +152,6 @@ class RowChunks(eqx.Module):
 
         out = jax.lax.map(one, (rows, idx.reshape(C, B, K)))
         return jax.tree.map(lambda o: o.reshape((C * B,) + o.shape[2:])[:n], out)
-
-    def in_supports(self, h: Array, size: int) -> tuple[RowChunks, Array]:
-        """``(chunks, overflow)``: the same rows with only their pairs inside the supports
-        at ``h`` (``r_ab < support * max(h_a, h_b)``, in list order) in ``size`` slots each,
-        and ``SUPPORT_FULL`` where a row has more. Every pass after the h solve sums kernel
-        terms that vanish outside both supports, so its sums are unchanged; it runs on
-        fewer slots (on a 3-D lattice 64 for the list's 112)."""
-        from .neighbors import SUPPORT_FULL
-
-        n = self.idx.shape[0]
-        support = self.physics.kernel_obj.support
-        h = jax.lax.stop_gradient(h)
-        x = jax.lax.stop_gradient(self.position)
-        chunks = RowChunks(x, self.idx, self.physics, self.chunk)
-
-        def keep(blk):
-            i = blk.row_index(n)
-            lim = support * jnp.maximum(h[i][:, None], h[blk.idx])
-            ok = blk.mask & (blk.r < lim)
-            at = jnp.cumsum(ok, axis=1, dtype=jnp.int32) - 1
-            slot = jnp.where(ok & (at < size), at, size)
-            rows = jnp.arange(ok.shape[0])[:, None]
-            cols = jnp.full((ok.shape[0], size + 1), n, self.idx.dtype).at[rows, slot].set(
-                jnp.where(ok, blk.idx, n).astype(self.idx.dtype), mode="drop")
-            return cols[:, :size], jnp.sum(ok, axis=1, dtype=jnp.int32)
-
-        idx, count = chunks.map(keep)
-        overflow = jnp.where(jnp.max(count) > size, SUPPORT_FULL, 0).astype(jnp.int32)
-        return RowChunks(self.position, idx, self.physics, self.chunk), overflow
 
     def scatter_many(self, totals: tuple, per_rows: tuple) -> tuple:
         """``totals`` plus the per-row values of :meth:`map` (one per particle)."""

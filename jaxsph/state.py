@@ -181,7 +181,7 @@ class Physics:
     cfl: float = 0.3
     force_cfl: float = 0.25
     precision: str = "f64"
-    row_chunk: int = 1024
+    row_chunk: int = 4096
 
     @property
     def alpha_switch(self) -> bool:

@@ -109,7 +109,7 @@ def _walled_case():
     h = compute_density(make_pairs(jnp.asarray(pos), nbrs, search)[0], m, jnp.asarray(h),
                         physics).smoothing_length
     search, nbrs = allocate(physics, jnp.asarray(pos), h, settings)
-    assert search.ghost_capacity and search.large and search.in_support
+    assert search.ghost_capacity and search.large
     whole = replace(search, physics=physics.replace(row_chunk=0))
     blocks = make_pairs(jnp.asarray(pos), nbrs, search)[0]
     assert isinstance(blocks[0], RowChunks) and len(blocks) >= 2  # chunks, ghosts
@@ -124,8 +124,7 @@ def _walled_case():
 
 def test_3d_walls_and_varied_h_in_chunks_equal_all_rows():
     """CALCFORCE in a walled 3-D box with widely varying h (ghosts, large levels) in chunks
-    of 100 rows, its later passes on the pairs inside the supports, equals all rows at once
-    to 1e-12."""
+    of 100 rows equals all rows at once to 1e-12."""
     search, whole, derivs, x = _walled_case()
     f = jax.jit(derivs, static_argnums=0)
     params = Params.create(alpha=1.0, beta=2.0)
@@ -160,33 +159,26 @@ def test_row_chunk_must_be_a_non_negative_integer():
             Physics(dim=1, box=(1.0,), row_chunk=bad)
 
 
-def test_the_passes_after_the_h_solve_keep_only_the_pairs_inside_the_supports():
-    """On the 3-D lattice (56 pairs inside 2h, a list of 112 slots) the chunked rows keep 80
-    slots for the passes after the h solve (56 with the buffers' headroom), each row's
-    in-support pairs in list order (checked against numpy); too few slots raise
-    SUPPORT_FULL, and a re-allocation that saw it grows them."""
-    from jaxsph.neighbors import SUPPORT_FULL
+def test_a_rebuild_in_row_chunks_lists_the_same_pairs(monkeypatch):
+    """Past ``_BUILD_AT_ONCE`` candidates the compiled rebuild runs in row chunks: it gives
+    the list of all rows at once slot for slot (the first K pairs, the long rows' further
+    ones, the counts), with large levels and long rows, before and after the particles
+    move."""
+    import jaxsph.neighbors as nbmod
 
-    scene = jaxsph.make_scene("uniform", dim=3, n=12, velocity_noise=0.1, row_chunk=200)
-    p, search, nbrs = jaxsph.prepare(scene.particles, scene.params, scene.physics)
-    assert search.capacity == 112 and search.in_support == 80
-    x, h = p.position, p.smoothing_length
-    chunks = make_pairs(x, nbrs, search)[0][0]
-    kept, bits = jax.jit(lambda x, h: chunks.in_supports(h, search.in_support))(x, h)
-    assert int(bits) == 0
-    idx, xs, hs = np.asarray(nbrs.idx), np.asarray(x), np.asarray(h)
-    n = len(xs)
-    for a in range(0, n, 97):
-        row = idx[a][idx[a] < n]
-        d = xs[a] - xs[row]
-        d -= np.round(d)  # the unit periodic box
-        inside = row[np.sqrt((d * d).sum(1)) < 2.0 * np.maximum(hs[a], hs[row])]
-        got = np.asarray(kept.idx[a])
-        np.testing.assert_array_equal(got[got < n], inside)
-    tight = replace(search, in_support=40)
-    d = calcforce(x, p.velocity, p.internal_energy, p.mass, h, nbrs, scene.params,
-                  search.physics, tight)
-    assert int(d.overflow) & SUPPORT_FULL
-    grown, _ = allocate(search.physics, x, h, search.settings, previous=tight,
-                        grow=SUPPORT_FULL)
-    assert grown.in_support >= 60
+    monkeypatch.setattr(nbmod, "_BUILD_AT_ONCE", 0)  # chunk every build
+    rng = np.random.default_rng(3)
+    physics, pos, h = _walled_3d(rng)
+    search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h),
+                            NeighborSettings(method="cell"))
+    assert search.large and search.extra_rows
+    whole = replace(search, physics=physics.replace(row_chunk=0))
+    moved = pos + rng.normal(0, 0.01, pos.shape)
+    moved[:, 0] = np.clip(moved[:, 0], 0.0, physics.box[0])
+    for x in (jnp.asarray(pos), jnp.asarray(moved)):
+        a = jax.jit(search.build)(x, jnp.asarray(h), nbrs)
+        b = jax.jit(whole.build)(x, jnp.asarray(h), nbrs)
+        assert int(a.overflow) == int(b.overflow) == 0
+        for k in ("idx", "extra_rows", "extra_idx", "counts", "n_large"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, k)),
+                                          np.asarray(getattr(b, k)), err_msg=k)

@@ -85,7 +85,7 @@ def main() -> None:
         from bench_box3d import measure
 
         for precision in ("f64", "f32"):
-            r = measure(args.n, args.steps, args.repeats, precision, "default", 1024)
+            r = measure(args.n, args.steps, args.repeats, precision, "default", None)
             add({"code": f"jaxsph {version('jaxsph')}", "precision": precision,
                  "particles": r["particles"], "neighbours": r["neighbours"],
                  "s_per_step": r["s_per_step"], "runs_s": r["runs_s"]})

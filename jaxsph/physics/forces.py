@@ -358,11 +358,6 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
     blocks, overflow = jax.named_call(make_pairs, name="pairs")(position, nbrs, search)
     dens = jax.named_call(compute_density, name="density")(blocks, mass, h, physics)
     rho, h = dens.density, dens.smoothing_length
-    if search.in_support and isinstance(blocks[0], RowChunks):
-        # the passes below sum only pairs inside their supports: keep those alone
-        real, bits = jax.named_call(blocks[0].in_supports, name="in_supports")(
-            h, search.in_support)
-        blocks, overflow = (real, *blocks[1:]), overflow | bits
     P, c = pressure_and_sound_speed(rho, internal_energy, params, physics)
     switch = dalpha = alpha_loc = None
     if physics.alpha_switch and alpha is None:
