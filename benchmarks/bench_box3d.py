@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
 from _common import compiled_chunk, machine, median, table, time_chunks, write_json
 
 import jaxsph
@@ -74,14 +73,6 @@ def main() -> None:
                     write_json("box3d", {"machine": machine(), "n_side": args.n,
                                          "steps": args.steps, "repeats": args.repeats,
                                          "rows": rows})
-    peers = [
-        {"case": "JAX-SPH (issue figure)", "precision": "f64", "particles": 32768,
-         "neighbours": 57, "slots": 0, "s_per_step": 1.02, "steps_per_s": 1 / 1.02,
-         "particle_steps_per_s": 3.2e4, "pairs_per_s": 3.2e4 * 57, "compile_s": np.nan},
-        {"case": "PySPH 2 threads (issue figure)", "precision": "f64", "particles": 32768,
-         "neighbours": 57, "slots": 0, "s_per_step": 0.49, "steps_per_s": 1 / 0.49,
-         "particle_steps_per_s": 6.7e4, "pairs_per_s": 6.7e4 * 57, "compile_s": np.nan},
-    ]
     cols = [("case", "case", ""), ("precision", "prec", ""), ("row_chunk", "chunk", "d"),
             ("particles", "N", "d"),
             ("neighbours", "nbrs in 2h", ".1f"), ("slots", "list slots", ".1f"),
@@ -89,9 +80,10 @@ def main() -> None:
             ("particle_steps_per_s", "particle-steps/s", ".3e"),
             ("pairs_per_s", "pairs/s", ".3e"), ("speedup", "x chunk 0", ".2f"),
             ("compile_s", "compile s", ".1f")]
-    print(table(rows + peers, cols))
+    print(table(rows, cols))
+    print("(the peers on the same box: python benchmarks/peers/box3d.py)")
     path = write_json("box3d", {"machine": machine(), "n_side": args.n, "steps": args.steps,
-                                "repeats": args.repeats, "rows": rows, "peers": peers})
+                                "repeats": args.repeats, "rows": rows})
     print(f"\nwrote {path}")
 
 
