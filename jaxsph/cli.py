@@ -375,19 +375,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _cache_env_on() -> bool:
+    """``JAXSPH_COMPILE_CACHE`` is unset or not ``0`` (``off``, ``false``, ``no``)."""
+    env = os.environ.get("JAXSPH_COMPILE_CACHE", "1").strip().lower()
+    return env not in ("0", "off", "false", "no")
+
+
 def compile_cache_on(args) -> bool:
     """The persistent compilation cache is on unless ``--no-compile-cache`` is given or
-    ``JAXSPH_COMPILE_CACHE`` is ``0`` (or ``off``, ``false``, ``no``)."""
-    env = os.environ.get("JAXSPH_COMPILE_CACHE", "1").strip().lower()
-    return not getattr(args, "no_compile_cache", False) and env not in ("0", "off", "false",
-                                                                          "no")
+    ``JAXSPH_COMPILE_CACHE`` turns it off."""
+    return not getattr(args, "no_compile_cache", False) and _cache_env_on()
 
 
 def entry() -> int:
     """The ``jaxsph`` command: :func:`main` with the CPU loader's warnings about cached
     programs dropped from standard error (see :mod:`jaxsph.cache`)."""
-    if os.environ.get("JAXSPH_COMPILE_CACHE", "1").strip().lower() not in ("0", "off",
-                                                                            "false", "no"):
+    if _cache_env_on():
         from jaxsph.cache import drop_loader_lines
 
         drop_loader_lines()

@@ -158,12 +158,16 @@ class RowChunks(eqx.Module):
         return tuple(t + v for t, v in zip(totals, per_rows, strict=True))
 
 
+def per_row(blk, fn):
+    """``fn(blk)``'s per-row values: on each chunk of a :class:`RowChunks`, else at once."""
+    return blk.map(fn) if isinstance(blk, RowChunks) else fn(blk)
+
+
 def sum_rows(blocks, fn, totals: tuple) -> tuple:
     """``totals`` (``[n, ...]`` each) plus, for every block, ``fn(block)``'s per-row values
     (a tuple like ``totals``) added at the block's rows."""
     for blk in blocks:
-        totals = blk.scatter_many(totals, blk.map(fn) if isinstance(blk, RowChunks)
-                                  else fn(blk))
+        totals = blk.scatter_many(totals, per_row(blk, fn))
     return totals
 
 

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..neighbors import NeighborList, NeighborSearch
-from ..pairs import PairBlock, RowChunks, make_pairs, sum_rows
+from ..pairs import PairBlock, make_pairs, per_row, sum_rows
 from ..state import Params, Physics
 from .density import compute_density
 from .eos import pressure_and_sound_speed
@@ -392,13 +392,9 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         dedt = jnp.zeros_like(h)
         mu_max = jnp.zeros_like(h)
         for blk in blocks:
-            def rows(b):
-                return _block_terms(b, velocity, mass, h, rho, P, c, dens.omega, params,
-                                    physics, switch, iad, internal_energy, alpha)
-            if isinstance(blk, RowChunks):
-                a, de, mu = blk.map(rows)
-            else:
-                a, de, mu = rows(blk)
+            a, de, mu = per_row(blk, lambda b: _block_terms(
+                b, velocity, mass, h, rho, P, c, dens.omega, params, physics, switch, iad,
+                internal_energy, alpha))
             accel, dedt = blk.scatter_many((accel, dedt), (a, de))
             mu_max = (jnp.maximum(mu_max, mu) if blk.all_rows
                       else mu_max.at[blk.rows].max(mu, mode="drop"))
