@@ -12,6 +12,7 @@ import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 
+from . import shard  # noqa: E402,F401
 from .api import Result, run  # noqa: E402
 from .datasets import dataset  # noqa: E402
 from .driver import RunResult, SimulationError, prepare  # noqa: E402

@@ -54,6 +54,7 @@ from .integrate import (
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate, list_stats
 from .pairs import make_pairs
 from .physics.density import solve_smoothing_length
+from .shard import placer
 from .state import Params, Particles, Physics, validate_params, validate_particles
 
 
@@ -306,7 +307,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         dt_min: float | None = None, neighbor: NeighborSettings | None = None,
         save_frames: bool = True, progress: Callable[[SimState], None] | None = None,
         max_retries: int = 20, max_h_raises: int = 4, save_times=None,
-        on_frame: Callable[[dict], None] | None = None) -> RunResult:
+        on_frame: Callable[[dict], None] | None = None, mesh=None) -> RunResult:
     """Run from ``particles`` to ``t_end`` with host checks after every chunk.
 
     Args:
@@ -327,6 +328,9 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         on_frame: called with every frame as it is taken; the frames are then not kept
             in memory (except the first and the last), so that a long run streams them
             to disk (:class:`jaxsph.io.hdf5.FrameWriter`).
+        mesh: a one-axis ``jax.sharding.Mesh`` (:func:`jaxsph.shard.particle_mesh`) to
+            split the particles over (:mod:`jaxsph.shard`; order them by cell first with
+            :func:`jaxsph.shard.order_by_cell`); the particle count must divide evenly.
 
     Raises:
         ValueError: bad input (before anything compiles).
@@ -334,6 +338,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
             carries the last good state and the frames so far.
     """
     check_run_args(t_end, fixed_dt, chunk_steps)
+    place = placer(mesh, particles.n)
     settings = neighbor or NeighborSettings()
     stats = RunStats()
     t_setup = _time.perf_counter()
@@ -341,16 +346,18 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     stats.list_builds = 1
     params = params.astype(physics.dtype)
     dtype = particles.position.dtype
-    state = jax.jit(bootstrap, static_argnames=("physics", "search"))(
-        particles, nbrs, params, physics=physics, search=search)
+    particles, nbrs = place(particles), place(nbrs)
+    state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
+        particles, nbrs, params, physics=physics, search=search))
     jax.block_until_ready(state)
     stats.setup_s = _time.perf_counter() - t_setup
     if int(state.derivs.overflow):
         search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
                                 settings, previous=search, grow=int(state.derivs.overflow))
         stats.list_builds += 1
-        state = jax.jit(bootstrap, static_argnames=("physics", "search"))(
-            particles, nbrs, params, physics=physics, search=search)
+        nbrs = place(nbrs)
+        state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
+            particles, nbrs, params, physics=physics, search=search))
     first_dt = fixed_dt if fixed_dt is not None else float(state.derivs.dt)
     if not np.isfinite(float(state.derivs.dt)) and fixed_dt is None:
         first_dt = t_end
@@ -378,14 +385,15 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     observers: dict = {}
     ctx = {"physics": physics, "settings": settings, "search": search, "nbrs": nbrs,
            "stats": stats, "max_h_raises": max_h_raises, "grow": 0,
-           "margin": float(nbrs.base_margin)}
+           "margin": float(nbrs.base_margin), "place": place}
 
     def get_chunk(physics, search, nbrs):
         key = (physics, search)
         if key not in compiled:
             fn = jax.jit(make_chunk(physics, search, chunk_steps, fixed_dt))
             t0 = _time.perf_counter()
-            compiled[key] = fn.lower(state, nbrs, params, t_end_arr, dt_min_arr).compile()
+            compiled[key] = fn.lower(place(state), place(nbrs), params, t_end_arr,
+                                     dt_min_arr).compile()
             stats.compile_s += _time.perf_counter() - t0
             stats.compiled_chunks += 1
         return compiled[key]
@@ -443,6 +451,7 @@ def _advance(state, params, ctx, stats, get_chunk, t_end_arr, dt_min_arr, max_st
                    f"{float(state.time):.6g} < t_end = {t_stop}", int(state.step), None,
                    state)
     physics, search, nbrs = ctx["physics"], ctx["search"], ctx["nbrs"]
+    state, nbrs = ctx["place"](state), ctx["place"](nbrs)
     fn = get_chunk(physics, search, nbrs)
     t0 = _time.perf_counter()
     new_state, new_nbrs, status, bad_step, bad_particle, detail, seen = fn(

@@ -64,6 +64,7 @@ after each chunk.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -722,12 +723,36 @@ def _choose_grid(physics: Physics, pos: np.ndarray, reach: np.ndarray,
     return best
 
 
-def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
-    """Host: ``(a, b)``, every ordered pair with ``r_ab < max(R_a, R_b)``, a != b, sorted by
-    a then b (a k-d tree, periodic where the box is)."""
+# Rows per k-d-tree query on the host: the pairs of one query are held as Python lists, so
+# the memory of a query grows with its rows (8192 rows of 100 pairs: about 30 MB).
+HOST_ROWS = 8192
+# Pairs per piece of the host's work on all pairs (displacements, ranks).
+_HOST_PAIRS = 1 << 22
+
+
+def _sorted_unique(a: np.ndarray, b: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Host: the distinct pairs ``(a, b)`` sorted by a then b (a sort, not numpy's hashed
+    ``unique``, which is several times slower at these sizes)."""
+    key = np.sort(a.astype(np.int64) * n + b)
+    if key.size:
+        key = key[np.concatenate([[True], key[1:] != key[:-1]])]
+    return (key // n).astype(np.int32), (key % n).astype(np.int32)
+
+
+def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray,
+                rows: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Host: ``(a, b)`` (int32), every ordered pair with ``r_ab < max(R_a, R_b)``, a != b,
+    sorted by a then b (a k-d tree, periodic where the box is).
+
+    The rows are queried ``rows`` at a time (default ``HOST_ROWS``), each with its own reach,
+    so only the pairs themselves are held whole (8 bytes a pair). A pair that the row with
+    the smaller reach does not find (``R_a <= r_ab < R_b``) is found by the other row and
+    handed back to it: these few, gathered over all queries, join their rows at the end.
+    """
     from scipy.spatial import cKDTree
 
     n, dim = pos.shape
+    rows = int(rows or HOST_ROWS)
     x = np.array(pos, np.float64)
     reach = np.asarray(reach, np.float64)
     side = []
@@ -741,28 +766,59 @@ def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
             x[:, k] -= x[:, k].min()
             side.append(float(x[:, k].max()) + 2.0 * float(reach.max()) + 1.0)
     tree = cKDTree(x, boxsize=side)
-    balls = tree.query_ball_point(x, r=reach, return_sorted=False)
-    lens = np.fromiter((len(b) for b in balls), np.int64, n)
-    a = np.repeat(np.arange(n), lens)
-    b = np.fromiter((j for row in balls for j in row), np.int64, int(lens.sum()))
-    a, b = np.concatenate([a, b]), np.concatenate([b, a])
-    key = np.unique(a[a != b] * n + b[a != b])
-    a, b = key // n, key % n
-    d = _host_displacement(physics, pos, a, b)
-    lim = np.maximum(reach[a], reach[b])
-    inside = np.sum(d * d, axis=1) < lim * lim
-    return a[inside], b[inside]
+    own, back = [], []
+    for r0 in range(0, n, rows):
+        r1 = min(r0 + rows, n)
+        balls = tree.query_ball_point(x[r0:r1], r=reach[r0:r1], return_sorted=True)
+        lens = np.fromiter((len(q) for q in balls), np.int64, r1 - r0)
+        a = np.repeat(np.arange(r0, r1, dtype=np.int32), lens)
+        b = np.fromiter(itertools.chain.from_iterable(balls), np.int32, int(lens.sum()))
+        del balls
+        keep = a != b
+        a, b = a[keep], b[keep]
+        d2 = np.sum(_host_displacement(physics, pos, a, b) ** 2, axis=1)
+        ra, rb = reach[a], reach[b]
+        inside = d2 < np.maximum(ra, rb) ** 2
+        # b's own query may miss a (d2 at or past R_b): hand the pair back to b's row. The
+        # relative 1e-9 covers the tree's rounding; a pair found twice is kept once.
+        give = inside & (d2 >= (rb * (1.0 - 1e-9)) ** 2)
+        back.append((b[give], a[give]))
+        own.append((a[inside], b[inside]))
+    if not any(t.size for t, _ in back):
+        return (np.concatenate([a for a, _ in own]), np.concatenate([b for _, b in own]))
+    ta, tb = _sorted_unique(np.concatenate([t for t, _ in back]),
+                            np.concatenate([u for _, u in back]), n)
+    cut = np.searchsorted(ta, np.arange(0, n + rows, rows))
+    out_a, out_b = [], []
+    for j in range(len(own)):
+        a, b = own[j]
+        own[j] = None  # freed as the merged rows are made
+        lo, hi = cut[j], cut[j + 1]
+        if hi > lo:
+            a, b = _sorted_unique(np.concatenate([a, ta[lo:hi]]),
+                                  np.concatenate([b, tb[lo:hi]]), n)
+        out_a.append(a)
+        out_b.append(b)
+    return np.concatenate(out_a), np.concatenate(out_b)
 
 
 def _host_displacement(physics: Physics, pos: np.ndarray, a: np.ndarray,
                        b: np.ndarray) -> np.ndarray:
     """Host: ``r_a - r_b`` of the pairs ``(a, b)``, the minimum image on periodic axes, as the
-    compiled displacement takes it."""
-    d = np.asarray(pos, np.float64)[a] - np.asarray(pos, np.float64)[b]
+    compiled displacement takes it (``mod(d + L/2, L) - L/2``, bit for bit: the mod, slow in
+    numpy, runs only where it changes its argument)."""
+    x = np.asarray(pos, np.float64)
+    d = np.empty((a.size, physics.dim))
     for k in range(physics.dim):
+        col = np.ascontiguousarray(x[:, k])
+        dk = col.take(a) - col.take(b)
         if physics.boundary[k][0] == "periodic":
             L = float(physics.box[k])
-            d[:, k] = np.mod(d[:, k] + 0.5 * L, L) - 0.5 * L
+            dk += 0.5 * L
+            out = (dk < 0.0) | (dk >= L)
+            dk[out] = np.mod(dk[out], L)
+            dk -= 0.5 * L
+        d[:, k] = dk
     return d
 
 
@@ -770,10 +826,14 @@ def _host_compact_count(physics: Physics, pos: np.ndarray, h: np.ndarray, margin
                         a: np.ndarray, b: np.ndarray) -> int:
     """Host: how many of the pairs ``(a, b)`` lie within ``max(c_a, c_b)``, ``c = support *
     margin * h`` (what :func:`jaxsph.pairs.compact_block` keeps of a fresh list)."""
-    d = _host_displacement(physics, pos, a, b)
     c = physics.kernel_obj.support * margin * np.asarray(h, np.float64)
-    lim = np.maximum(c[a], c[b])
-    return int(np.sum(np.sum(d * d, axis=1) < lim * lim))
+    total = 0
+    for s in range(0, a.size, _HOST_PAIRS):  # in pieces: a displacement is 24 bytes a pair
+        aa, bb = a[s:s + _HOST_PAIRS], b[s:s + _HOST_PAIRS]
+        d = _host_displacement(physics, pos, aa, bb)
+        lim = np.maximum(c[aa], c[bb])
+        total += int(np.sum(np.sum(d * d, axis=1) < lim * lim))
+    return total
 
 
 # "auto" compacts the pairs for the physics passes where the list's slots exceed the
@@ -790,20 +850,23 @@ def _host_list(search: NeighborSearch, a: np.ndarray, b: np.ndarray, n: int):
     in the layout of ``search``."""
     K, M, K2 = search.capacity, search.extra_rows, search.extra_capacity
     counts = np.bincount(a, minlength=n).astype(np.int32)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.arange(a.size) - start[a]
+    start = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)[:-1]])
     idx = np.full((n, K), n, np.int32)
-    first = rank < K
-    idx[a[first], rank[first]] = b[first]
     extra_rows = np.full(M, n, np.int32)
     extra_idx = np.full((M, K2 if M else 0), n, np.int32)
+    where = np.full(n, M, np.int64)
     if M:
         long_rows = np.nonzero(counts > K)[0][:M]
         extra_rows[:long_rows.size] = long_rows
-        where = np.full(n, M, np.int64)
         where[long_rows] = np.arange(long_rows.size)
-        more = (rank >= K) & (rank < K + K2) & (where[a] < M)
-        extra_idx[where[a[more]], rank[more] - K] = b[more]
+    for s in range(0, a.size, _HOST_PAIRS):  # in pieces: the ranks are 8 bytes a pair
+        aa, bb = a[s:s + _HOST_PAIRS], b[s:s + _HOST_PAIRS]
+        rank = np.arange(s, s + aa.size) - start[aa]
+        first = rank < K
+        idx[aa[first], rank[first]] = bb[first]
+        if M:
+            more = (rank >= K) & (rank < K + K2) & (where[aa] < M)
+            extra_idx[where[aa[more]], rank[more] - K] = bb[more]
     return idx, extra_rows, extra_idx, counts
 
 
@@ -1021,22 +1084,30 @@ def pairs_of(nbrs: NeighborList) -> list[np.ndarray]:
 
 
 def list_stats(search: NeighborSearch, nbrs: NeighborList, h: Array) -> dict:
-    """Host diagnostics: slots per particle against the pairs inside each pair's support."""
-    rows = pairs_of(nbrs)
-    n = len(rows)
-    pos = np.asarray(nbrs.position)
-    hh = np.asarray(h)
-    disp, _ = make_space(search.physics)
+    """Host diagnostics: slots per particle against the pairs inside each pair's support
+    (counted in pieces of rows, so that a list of 10^8 pairs needs no copy of its own)."""
+    idx = np.asarray(nbrs.idx)
+    n = idx.shape[0]
+    pos = np.asarray(nbrs.position, np.float64)
+    hh = np.asarray(h, np.float64)
     support = search.physics.kernel_obj.support
-    real = np.zeros(n, int)
-    a = np.repeat(np.arange(n), [r.size for r in rows])
-    b = np.concatenate(rows) if rows else np.zeros(0, int)
-    if b.size:
-        d = np.asarray(disp(jnp.asarray(pos[a]), jnp.asarray(pos[b])))
-        r = np.sqrt((d * d).sum(-1))
-        inside = r < support * np.maximum(hh[a], hh[b])
-        real = np.bincount(a[inside], minlength=n)
-    listed = np.array([r.size for r in rows])
+    real = np.zeros(n, np.int64)
+    listed = np.zeros(n, np.int64)
+
+    def count(a, b):
+        d = _host_displacement(search.physics, pos, a, b)
+        lim = support * np.maximum(hh[a], hh[b])
+        real[:] += np.bincount(a[np.sum(d * d, axis=1) < lim * lim], minlength=n)
+        listed[:] += np.bincount(a, minlength=n)
+
+    step = max(1, _HOST_PAIRS // max(idx.shape[1], 1))
+    for r0 in range(0, n, step):
+        rows, cols = np.nonzero(idx[r0:r0 + step] < n)
+        count(rows + r0, idx[r0:r0 + step][rows, cols])
+    extra_rows, extra_idx = np.asarray(nbrs.extra_rows), np.asarray(nbrs.extra_idx)
+    if extra_idx.size:
+        rows, cols = np.nonzero((extra_idx < n) & (extra_rows < n)[:, None])
+        count(extra_rows[rows], extra_idx[rows, cols])
     slots = search.capacity + search.extra_rows * search.extra_capacity / n
     # The physics passes run on the compacted block where there is one.
     force = search.compact / n if search.compact else slots

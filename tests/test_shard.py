@@ -1,0 +1,118 @@
+"""A run split over four host devices (``jaxsph.shard``) against the same run on one.
+
+The comparison runs in a child process: the device count is fixed when jax starts, and
+this process has started it with one device.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import jaxsph
+from jaxsph.shard import cell_order, check_mesh, particle_mesh
+
+CHILD = textwrap.dedent("""
+    import json, os, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import jaxsph
+    from jaxsph.shard import order_by_cell, particle_mesh
+
+    cases = {
+        # a 3-D periodic box whose noisy velocities rebuild the list during the run
+        "lattice3d": (jaxsph.make_scene("uniform", dim=3, n=8, velocity_noise=0.3), 0.05),
+        # a 2-D Sedov blast: h over a wide range, large rows, the compacted block
+        "sedov2d": (jaxsph.make_scene("sedov", n=32), 0.01),
+        # a 1-D blast between reflecting walls: the walls' ghost rows
+        "blast1d": (jaxsph.make_scene("blast_wave"), 0.004),
+    }
+    mesh = particle_mesh(4)
+    out = {}
+    for name, (scene, t_end) in cases.items():
+        p = order_by_cell(scene.particles, scene.physics)
+        one = jaxsph.run_particles(p, scene.params, scene.physics, t_end, chunk_steps=20)
+        four = jaxsph.run_particles(p, scene.params, scene.physics, t_end, chunk_steps=20,
+                                    mesh=mesh)
+        a, b = one.final.particles, four.final.particles
+        out[name] = {
+            "steps": [int(one.final.step), int(four.final.step)],
+            "builds": [one.stats.list_builds, four.stats.list_builds],
+            "devices": len(four.final.particles.position.sharding.device_set),
+            "frames": [len(one.frames), len(four.frames)],
+            "diff": {k: float(np.max(np.abs(np.asarray(getattr(a, k))
+                                            - np.asarray(getattr(b, k)))))
+                     for k in ("position", "velocity", "internal_energy",
+                               "smoothing_length")},
+            "scale": {k: float(np.max(np.abs(np.asarray(getattr(a, k)))))
+                      for k in ("position", "velocity", "internal_energy",
+                                "smoothing_length")},
+        }
+    uneven = jaxsph.make_scene("uniform", dim=3, n=7)
+    try:
+        jaxsph.run_particles(uneven.particles, uneven.params, uneven.physics, 0.01,
+                             mesh=mesh)
+        out["uneven"] = "ran"
+    except ValueError as err:
+        out["uneven"] = str(err)
+    print("RESULT " + json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def sharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True,
+                          env=env, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [s for s in proc.stdout.splitlines() if s.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+@pytest.mark.parametrize("case", ["lattice3d", "sedov2d", "blast1d"])
+def test_a_run_on_four_devices_equals_the_run_on_one(sharded, case):
+    r = sharded[case]
+    assert r["devices"] == 4  # the particles really were split
+    assert r["steps"][0] == r["steps"][1] and r["steps"][0] > 5
+    assert r["builds"][0] == r["builds"][1] and r["frames"][0] == r["frames"][1]
+    for k, d in r["diff"].items():
+        # each row sums over its own slots in the same order on either layout; only the
+        # sums over all particles may differ, at round-off
+        assert d <= 1e-12 * r["scale"][k], (case, k, d)
+
+
+def test_the_lattice_run_rebuilds_its_list(sharded):
+    assert sharded["lattice3d"]["builds"][0] >= 2
+
+
+def test_particles_that_do_not_split_evenly_are_refused(sharded):
+    assert "do not split evenly" in sharded["uneven"]
+    assert "343" in sharded["uneven"]
+
+
+def test_a_mesh_larger_than_the_devices_is_refused():
+    with pytest.raises(ValueError, match="devices asked for"):
+        particle_mesh(1000)
+    with pytest.raises(ValueError, match="one-axis"):
+        check_mesh("four", 8)
+
+
+def test_cell_order_groups_particles_by_cell():
+    scene = jaxsph.make_scene("uniform", dim=2, n=8)
+    rng = np.random.default_rng(0)
+    perm0 = rng.permutation(scene.particles.n)
+    pos = np.asarray(scene.particles.position)[perm0]
+    cell = 0.25  # a 4 x 4 grid over the unit box
+    perm = cell_order(scene.physics, pos, cell)
+    assert sorted(perm) == list(range(scene.particles.n))
+    c = np.floor(pos[perm] / cell).astype(int)
+    key = c[:, 1] * 4 + c[:, 0]  # the last axis slowest
+    assert np.all(np.diff(key) >= 0)
