@@ -9,9 +9,12 @@ mesh and runs it ``--repeats`` times from the same state; it reports the median 
 its final state lies from the one-device run's (written by the first process). Usage::
 
     python benchmarks/bench_shard.py [--n 32] [--devices 4] [--steps 10] [--repeats 5]
+        [--row-chunk N]
 
-Host devices share the machine's cores: on a CPU this measures what the partitioning
-costs, not what more machines would give.
+Over more than one device the rows are taken at once (``jaxsph.shard.physics_for``: the
+partitioner cannot split the row chunks' loop); the one-device runs keep the physics' row
+chunks unless ``--row-chunk`` is given. Host devices share the machine's cores: on a CPU
+this measures what the partitioning costs, not what more machines would give.
 """
 
 from __future__ import annotations
@@ -28,20 +31,23 @@ from pathlib import Path
 from _common import machine, median, table, write_json
 
 
-def child(n: int, mesh_size: int, steps: int, repeats: int, reference: str) -> dict:
+def child(n: int, mesh_size: int, steps: int, repeats: int, reference: str,
+          row_chunk: int | None) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     import jaxsph
     from jaxsph.integrate import bootstrap, make_chunk
-    from jaxsph.shard import order_by_cell, particle_mesh, placer
+    from jaxsph.shard import order_by_cell, particle_mesh, physics_for, placer
 
-    scene = jaxsph.make_scene("uniform", dim=3, n=n, velocity_noise=0.05)
-    physics, params = scene.physics, scene.params
+    kw = {} if row_chunk is None else {"row_chunk": row_chunk}
+    scene = jaxsph.make_scene("uniform", dim=3, n=n, velocity_noise=0.05, **kw)
+    mesh = particle_mesh(mesh_size) if len(jax.devices()) > 1 else None
+    physics, params = physics_for(scene.physics, mesh), scene.params
     p = order_by_cell(scene.particles, physics)
     p, search, nbrs = jaxsph.prepare(p, params, physics)
-    place = placer(particle_mesh(mesh_size) if len(jax.devices()) > 1 else None, p.n)
+    place = placer(mesh, p.n)
     p, nbrs = place(p), place(nbrs)
     state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
         p, nbrs, params, physics=physics, search=search))
@@ -69,6 +75,7 @@ def child(n: int, mesh_size: int, steps: int, repeats: int, reference: str) -> d
         np.savez(ref, position=pos, velocity=vel)
         diff = 0.0
     return {"particles": p.n, "host_devices": len(jax.devices()),
+            "row_chunk": physics.row_chunk,
             "mesh": mesh_size if len(jax.devices()) > 1 else 0,
             "compile_s": compile_s, "s_per_step": median(times) / steps,
             "runs_s": times, "max_diff_vs_one_device": diff,
@@ -81,12 +88,13 @@ def main() -> None:
     ap.add_argument("--devices", type=int, default=4)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--row-chunk", type=int, default=None, help="default: the physics'")
     ap.add_argument("--child", nargs=2, type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--reference", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
         print("RESULT " + json.dumps(child(args.n, args.child[1], args.steps, args.repeats,
-                                           args.reference)))
+                                           args.reference, args.row_chunk)))
         return
     ref = str(Path(tempfile.mkdtemp()) / "one_device.npz")
     configs = [(1, 1)] + [(args.devices, m) for m in range(1, args.devices + 1)
@@ -98,7 +106,10 @@ def main() -> None:
         proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child",
                                str(devices), str(mesh), "--n", str(args.n), "--steps",
                                str(args.steps), "--repeats", str(args.repeats),
-                               "--reference", ref], capture_output=True, text=True, env=env)
+                               "--reference", ref]
+                              + ([] if args.row_chunk is None
+                                 else ["--row-chunk", str(args.row_chunk)]),
+                              capture_output=True, text=True, env=env)
         lines = [s for s in proc.stdout.splitlines() if s.startswith("RESULT ")]
         if proc.returncode or not lines:
             raise SystemExit(f"{devices} devices, mesh {mesh} failed:\n{proc.stderr[-3000:]}")
@@ -110,7 +121,8 @@ def main() -> None:
     base = rows[0]["s_per_step"]
     for r in rows:
         r["speedup"] = base / r["s_per_step"]
-    cols = [("particles", "N", "d"), ("host_devices", "host devices", "d"),
+    cols = [("particles", "N", "d"), ("row_chunk", "chunk", "d"),
+            ("host_devices", "host devices", "d"),
             ("mesh", "mesh", "d"), ("compile_s", "compile s", ".1f"),
             ("s_per_step", "s/step", ".3f"), ("speedup", "vs 1 device", ".2f"),
             ("max_diff_vs_one_device", "max |diff|", ".1e")]

@@ -54,7 +54,7 @@ from .integrate import (
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate, list_stats
 from .pairs import make_pairs
 from .physics.density import solve_smoothing_length
-from .shard import placer
+from .shard import physics_for, placer
 from .state import Params, Particles, Physics, validate_params, validate_particles
 
 
@@ -331,6 +331,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         mesh: a one-axis ``jax.sharding.Mesh`` (:func:`jaxsph.shard.particle_mesh`) to
             split the particles over (:mod:`jaxsph.shard`; order them by cell first with
             :func:`jaxsph.shard.order_by_cell`); the particle count must divide evenly.
+            Over more than one device the rows are taken at once (no row chunks).
 
     Raises:
         ValueError: bad input (before anything compiles).
@@ -339,6 +340,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     """
     check_run_args(t_end, fixed_dt, chunk_steps)
     place = placer(mesh, particles.n)
+    physics = physics_for(physics, mesh)
     settings = neighbor or NeighborSettings()
     stats = RunStats()
     t_setup = _time.perf_counter()

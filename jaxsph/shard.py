@@ -10,6 +10,12 @@ run over its own slots in the same order as on one device, so the sharded run re
 the unsharded one; only sums over all particles (the diagnostics, the common motion that
 the rebuild test subtracts) may add in another order.
 
+Row chunks (``Physics.row_chunk``) are a sequential loop over the particle axis, which the
+partitioner cannot split: it runs every chunk on every device (measured: a 32^3 box took
+0.71 and 1.48 s a step on 2 and 4 host devices against 0.24 on one). A sharded run
+therefore takes its rows all at once (:func:`physics_for`), each device holding n/D of
+them; on 2 cores and 4 host devices it then runs as fast as on one (0.27 s a step).
+
 Neighbours mostly live on the same device when consecutive particles are close:
 :func:`order_by_cell` sorts a scene's particles by the cell they lie in (the slowest axis
 last), so that each device holds a slab of the box and only the particles near a slab's
@@ -56,6 +62,14 @@ def particle_mesh(devices: int | Sequence | None = None) -> Mesh:
     else:
         chosen = list(devices)
     return Mesh(np.asarray(chosen), (AXIS,))
+
+
+def physics_for(physics: Physics, mesh: Mesh | None) -> Physics:
+    """``physics`` as a run over ``mesh`` takes it: without row chunks where the mesh has
+    more than one device (the partitioner would repeat the chunks' loop on every device)."""
+    if mesh is None or mesh.size == 1 or not physics.row_chunk:
+        return physics
+    return physics.replace(row_chunk=0)
 
 
 def check_mesh(mesh: Mesh, n: int) -> None:

@@ -33,6 +33,9 @@ CHILD = textwrap.dedent("""
         "sedov2d": (jaxsph.make_scene("sedov", n=32), 0.01),
         # a 1-D blast between reflecting walls: the walls' ghost rows
         "blast1d": (jaxsph.make_scene("blast_wave"), 0.004),
+        # row chunks on one device; the sharded run takes its rows at once
+        "chunked": (jaxsph.make_scene("uniform", dim=3, n=8, velocity_noise=0.3,
+                                      row_chunk=100), 0.05),
     }
     mesh = particle_mesh(4)
     out = {}
@@ -47,6 +50,7 @@ CHILD = textwrap.dedent("""
             "builds": [one.stats.list_builds, four.stats.list_builds],
             "devices": len(four.final.particles.position.sharding.device_set),
             "frames": [len(one.frames), len(four.frames)],
+            "row_chunk": [one.physics.row_chunk, four.physics.row_chunk],
             "diff": {k: float(np.max(np.abs(np.asarray(getattr(a, k))
                                             - np.asarray(getattr(b, k)))))
                      for k in ("position", "velocity", "internal_energy",
@@ -77,7 +81,7 @@ def sharded():
     return json.loads(line[len("RESULT "):])
 
 
-@pytest.mark.parametrize("case", ["lattice3d", "sedov2d", "blast1d"])
+@pytest.mark.parametrize("case", ["lattice3d", "sedov2d", "blast1d", "chunked"])
 def test_a_run_on_four_devices_equals_the_run_on_one(sharded, case):
     r = sharded[case]
     assert r["devices"] == 4  # the particles really were split
@@ -85,8 +89,13 @@ def test_a_run_on_four_devices_equals_the_run_on_one(sharded, case):
     assert r["builds"][0] == r["builds"][1] and r["frames"][0] == r["frames"][1]
     for k, d in r["diff"].items():
         # each row sums over its own slots in the same order on either layout; only the
-        # sums over all particles may differ, at round-off
+        # sums over all particles may differ, at round-off (and the chunked case's rows,
+        # summed in chunks on one device, agree with the rows at once to 1e-13)
         assert d <= 1e-12 * r["scale"][k], (case, k, d)
+
+
+def test_a_sharded_run_takes_its_rows_at_once(sharded):
+    assert sharded["chunked"]["row_chunk"] == [100, 0]
 
 
 def test_the_lattice_run_rebuilds_its_list(sharded):
