@@ -12,9 +12,10 @@ mirrored tube is periodic), and every stage calls the search's ``update`` at its
 positions, which rebuilds only where the stage has moved past the list's skin, so every
 pair within a support is found at every stage. Steps are fixed: ``dt = t_end / steps``,
 with ``steps`` the leapfrog's own step count at the Courant number of the scene (``x1``)
-or a multiple of it; each solver's cost is its force evaluations a step. Overflow bits of
-the carried list are checked at the end: a run that set one is run again with twice the
-list's headroom (up to 4x), and one that still overflows is reported as failed.
+or a multiple of it; each solver's cost is its force evaluations a step. The steps run in
+compiled chunks of 100; a chunk whose list overflowed is run again from its start on a list
+re-allocated there, as the driver does for the leapfrog (a rarefaction's h outgrows the
+cells, a shock crowds the rows), and the time of every try counts.
 
 Reports, for each resolution, L1(rho) on Sod's window at t = 0.2 and the run's wall time
 (compilation apart), and writes ``benchmarks/results/integrators.json``. Usage::
@@ -35,7 +36,7 @@ from _common import machine, median, table, write_json
 
 import jaxsph
 from jaxsph.metrics import l1_errors
-from jaxsph.neighbors import make_space
+from jaxsph.neighbors import allocate, make_space
 from jaxsph.physics import calcforce
 
 SOLVERS = {"heun": (diffrax.Heun, 2), "ralston": (diffrax.Ralston, 2),
@@ -50,69 +51,102 @@ def sod_error(scene, position, velocity, energy, rho, pressure, t) -> float:
                      float(scene.params.gamma), scene.profile, scene.center)["rho"]
 
 
-def diffrax_run(scene, solver_name: str, steps: int, repeats: int,
-                headroom: float = 1.25) -> dict:
+def diffrax_run(scene, solver_name: str, steps: int, repeats: int, chunk: int = 100,
+                max_retries: int = 10) -> dict:
     physics, params = scene.physics, scene.params.astype(scene.physics.dtype)
-    settings = jaxsph.NeighborSettings(capacity_multiplier=headroom)
-    p, search, nbrs = jaxsph.prepare(scene.particles, params, physics, settings)
+    settings = jaxsph.NeighborSettings()
+    p, search0, nbrs0 = jaxsph.prepare(scene.particles, params, physics, settings)
     t_end = float(scene.t_end)
     dt = t_end / steps
     mass = p.mass
     solver = SOLVERS[solver_name][0]()
     _, shift = make_space(physics)
+    programs: dict = {}
+    timing = {"compile_s": 0.0}
 
-    def field(t, y, nb):
-        r, v, e, h = y
-        nb = search.update(r, h, nb)
-        d = calcforce(r, v, e, mass, h, nb, params, physics, search)
-        return v, d.accel, d.dedt, (d.smoothing_length - h) / dt
+    def program(search, y, nb):
+        """The compiled chunk of ``chunk`` steps and the final observation for ``search``
+        (compiled on first use; its time kept apart)."""
+        if search in programs:
+            return programs[search]
 
-    term = diffrax.ODETerm(field)
+        def field(t, y, nb):
+            r, v, e, h = y
+            nb = search.update(r, h, nb)
+            d = calcforce(r, v, e, mass, h, nb, params, physics, search)
+            return v, d.accel, d.dedt, (d.smoothing_length - h) / dt
 
-    @jax.jit
-    def run(y0, nb0):
-        state0 = solver.init(term, 0.0, dt, y0, nb0)
+        term = diffrax.ODETerm(field)
 
-        def body(carry, k):
-            y, nb, sstate, bits = carry
-            nb = search.update(y[0], y[3], nb)
-            t0 = k * dt
-            y1, _, _, sstate, _ = solver.step(term, t0, t0 + dt, y, nb, sstate,
+        def run(y0, nb0, k0):
+            state0 = solver.init(term, k0 * dt, k0 * dt + dt, y0, nb0)
+
+            def body(carry, k):
+                y, nb, sstate, bits = carry
+                nb = search.update(y[0], y[3], nb)
+                y1, _, _, s1, _ = solver.step(term, k * dt, k * dt + dt, y, nb, sstate,
                                               made_jump=False)
-            # periodic axes: back into the box after the step (the stages' pairs take the
-            # minimum image, so a stage a little outside it is fine)
-            y1 = (shift(y1[0], jnp.zeros_like(y1[0])),) + tuple(y1[1:])
-            return (y1, nb, sstate, bits | nb.overflow), None
+                # periodic axes: back into the box after the step (the stages' pairs take
+                # the minimum image, so a stage a little outside it is fine)
+                y1 = (shift(y1[0], jnp.zeros_like(y1[0])),) + tuple(y1[1:])
+                live = k < steps
+                y1 = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y1, y)
+                return (y1, nb, s1, bits | jnp.where(live, nb.overflow, 0)), None
 
-        (y, nb, _, bits), _ = jax.lax.scan(body, (y0, nb0, state0, nb0.overflow),
-                                           jnp.arange(steps, dtype=physics.dtype))
-        nb = search.update(y[0], y[3], nb)
-        d = calcforce(y[0], y[1], y[2], mass, y[3], nb, params, physics, search)
-        return y, d.density, d.pressure, bits | nb.overflow, nb.builds
+            ks = (k0 + jnp.arange(chunk)).astype(physics.dtype)
+            (y, nb, _, bits), _ = jax.lax.scan(body, (y0, nb0, state0, nb0.overflow), ks)
+            return y, nb, bits
 
-    y0 = (p.position, p.velocity, p.internal_energy, p.smoothing_length)
-    t0 = time.perf_counter()
-    compiled = run.lower(y0, nbrs).compile()
-    compile_s = time.perf_counter() - t0
+        def observe(y, nb):
+            nb = search.update(y[0], y[3], nb)
+            d = calcforce(y[0], y[1], y[2], mass, y[3], nb, params, physics, search)
+            return d.density, d.pressure, nb.overflow
+
+        t0 = time.perf_counter()
+        k0 = jnp.asarray(0, jnp.int32)
+        fns = (jax.jit(run).lower(y, nb, k0).compile(), jax.jit(observe).lower(y, nb).compile())
+        timing["compile_s"] += time.perf_counter() - t0
+        programs[search] = fns
+        return fns
+
+    def once():
+        y = (p.position, p.velocity, p.internal_energy, p.smoothing_length)
+        search, nb, k, run_s, retries = search0, nbrs0, 0, 0.0, 0
+        while k < steps:
+            fn = program(search, y, nb)[0]
+            t0 = time.perf_counter()
+            y1, nb1, bits = fn(y, nb, jnp.asarray(k, jnp.int32))
+            jax.block_until_ready(y1)
+            run_s += time.perf_counter() - t0
+            finite = all(bool(np.all(np.isfinite(np.asarray(a)))) for a in y1)
+            if int(bits):  # as the driver does: a list for the chunk's start, re-run
+                retries += 1
+                if retries > max_retries:
+                    raise RuntimeError(f"{solver_name}: the list kept overflowing (bits "
+                                       f"{int(bits)}) at step {k}")
+                also = ((y1[0], y1[3]),) if finite else ()
+                search, nb = allocate(physics, y[0], y[3], settings, previous=search,
+                                      grow=int(bits), also=also)
+                continue
+            if not finite:
+                raise RuntimeError(f"{solver_name}: non-finite state by step {k + chunk}")
+            y, nb, k = y1, nb1, k + chunk
+        t0 = time.perf_counter()
+        rho, pressure, bits = program(search, y, nb)[1](y, nb)
+        jax.block_until_ready(rho)
+        return y, rho, pressure, int(bits), run_s + time.perf_counter() - t0, retries
+
     walls = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = compiled(y0, nbrs)
-        jax.block_until_ready(out)
-        walls.append(time.perf_counter() - t0)
-    y, rho, pressure, bits, builds = out
-    finite = bool(np.all(np.isfinite(np.asarray(rho))))
-    if int(bits):
-        if headroom < 4.0 and finite:  # once more with room for twice the pairs
-            return diffrax_run(scene, solver_name, steps, repeats, 2.0 * headroom)
-        raise RuntimeError(f"{solver_name}: the list overflowed (bits {int(bits)}) with "
-                           f"capacity headroom {headroom}; the final state is "
-                           f"{'finite' if finite else 'not finite'}")
-    err = sod_error(scene, y[0], y[1], y[2], rho, pressure, t_end) if finite else float("inf")
+        y, rho, pressure, bits, wall, retries = once()
+        walls.append(wall)
+    if bits:
+        raise RuntimeError(f"{solver_name}: the final list overflowed (bits {bits})")
+    err = sod_error(scene, y[0], y[1], y[2], rho, pressure, t_end)
     return {"integrator": f"diffrax {solver_name}", "steps": steps,
             "evaluations": steps * SOLVERS[solver_name][1], "l1_rho": err,
-            "run_s": median(walls), "compile_s": compile_s, "builds": int(builds),
-            "headroom": headroom}
+            "run_s": median(walls), "compile_s": timing["compile_s"],
+            "reallocations": retries}
 
 
 def leapfrog_run(scene, fixed_steps: int | None, repeats: int) -> dict:

@@ -206,8 +206,8 @@ def finish(payload: dict, readme: bool) -> None:
         old = readme_path.read_text()
         if "<!-- pareto-table -->" not in old:
             raise SystemExit("the README has no <!-- pareto-table --> markers")
-        readme_path.write_text(re.sub(r"(<!-- pareto-table -->\n).*?(\n<!-- /pareto-table -->)",
-                                      lambda m: m.group(1) + text + m.group(2), old,
+        readme_path.write_text(re.sub(r"(<!-- pareto-table -->\n).*?(<!-- /pareto-table -->)",
+                                      lambda m: m.group(1) + text + "\n" + m.group(2), old,
                                       flags=re.S))
 
 
