@@ -12,13 +12,12 @@ LABELS = {"x": ("x", "velocity"), "r": ("r", "radial velocity"),
           "phi": ("r", "azimuthal velocity")}
 
 
-def _pyplot():
-    import matplotlib
+def new_figure(**kw):
+    """A matplotlib figure drawn by Agg, without pyplot (whose import, about 0.6 s, and
+    global figure registry a headless run does not need)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(**kw)
 
 
 def plot_profiles(path: str | Path, frame: dict, scene, reference=None, title: str = "",
@@ -30,7 +29,6 @@ def plot_profiles(path: str | Path, frame: dict, scene, reference=None, title: s
     ``frame`` is in the box frame (the scene's ``origin`` is added). ``extra(ax)`` may draw
     one more panel (a scene's own diagnostic, e.g. a growth curve).
     """
-    plt = _pyplot()
     x = physical_positions(frame, scene.origin)
     coord, vel = profile_of(x, frame["velocity"], scene.profile, scene.center)
     lo, hi = scene.plot_range or (coord.min(), coord.max())
@@ -42,7 +40,8 @@ def plot_profiles(path: str | Path, frame: dict, scene, reference=None, title: s
     keys = dict(zip(data, ("rho", "v", "p", "e"), strict=True))
     panels = 4 + int(scene.plot_map and x.shape[1] >= 2) + int(extra is not None)
     cols = 2 if panels <= 4 else 3
-    fig, axes = plt.subplots(2, cols, figsize=(5 * cols, 7))
+    fig = new_figure(figsize=(5 * cols, 7))
+    axes = fig.subplots(2, cols)
     axes = axes.ravel()
     cs = np.linspace(lo, hi, 4000)
     ref = None
@@ -93,5 +92,4 @@ def plot_profiles(path: str | Path, frame: dict, scene, reference=None, title: s
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

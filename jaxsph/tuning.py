@@ -825,14 +825,12 @@ def _fmt_params(params: Params, u: dict, fit) -> str:
 
 def plot_tuning(path: str | Path, summary: dict) -> Path:
     """``tune.png``: the loss and the fitted parameters against the iteration."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .plot import new_figure
 
     hist = summary["iterations"]
     its = [h["iteration"] for h in hist]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig = new_figure(figsize=(10, 3.8))
+    a, b = fig.subplots(1, 2)
     a.semilogy(its, [h["loss"] for h in hist], "o-", ms=3)
     a.set_xlabel("iteration")
     a.set_ylabel("loss")
@@ -845,5 +843,4 @@ def plot_tuning(path: str | Path, summary: dict) -> Path:
     b.set_title(f"{summary['scene']}: {summary['optimizer']}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)

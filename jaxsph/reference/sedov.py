@@ -73,7 +73,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import integrate
 
 __all__ = [
     "GAMMA_MAX",
@@ -301,6 +300,8 @@ def _surface(dim: int) -> float:
 
 def _energy_integral(sol: _Solution) -> float:
     """``I = int_0^1 (g f**2 + h) lambda**(j - 1) d lambda`` (dimensionless energy)."""
+    from scipy import integrate  # here: scipy.integrate costs 0.3 s of every import
+
     j = sol.dim
 
     def integrand(s: float) -> float:
