@@ -26,20 +26,21 @@ CHILD = textwrap.dedent("""
     import jaxsph
     from jaxsph.shard import order_by_cell, particle_mesh
 
-    cases = {
-        # a 3-D periodic box whose noisy velocities rebuild the list during the run
-        "lattice3d": (jaxsph.make_scene("uniform", dim=3, n=8, velocity_noise=0.3), 0.05),
+    cases = {  # built lazily: only those asked for run
+        # a 3-D periodic box whose noisy velocities rebuild the list during the run, in
+        # row chunks on one device (the sharded run takes its rows at once)
+        "lattice3d": (lambda: jaxsph.make_scene("uniform", dim=3, n=8, velocity_noise=0.3,
+                                                row_chunk=100), 0.05),
         # a 2-D Sedov blast: h over a wide range, large rows, the compacted block
-        "sedov2d": (jaxsph.make_scene("sedov", n=32), 0.01),
+        "sedov2d": (lambda: jaxsph.make_scene("sedov", n=32), 0.01),
         # a 1-D blast between reflecting walls: the walls' ghost rows
-        "blast1d": (jaxsph.make_scene("blast_wave"), 0.004),
-        # row chunks on one device; the sharded run takes its rows at once
-        "chunked": (jaxsph.make_scene("uniform", dim=3, n=8, velocity_noise=0.3,
-                                      row_chunk=100), 0.05),
+        "blast1d": (lambda: jaxsph.make_scene("blast_wave"), 0.004),
     }
     mesh = particle_mesh(4)
     out = {}
-    for name, (scene, t_end) in cases.items():
+    for name in sys.argv[1:]:
+        make, t_end = cases[name]
+        scene = make()
         p = order_by_cell(scene.particles, scene.physics)
         one = jaxsph.run_particles(p, scene.params, scene.physics, t_end, chunk_steps=20)
         four = jaxsph.run_particles(p, scene.params, scene.physics, t_end, chunk_steps=20,
@@ -70,32 +71,44 @@ CHILD = textwrap.dedent("""
 """)
 
 
-@pytest.fixture(scope="module")
-def sharded():
+def four_devices(*cases):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True,
-                          env=env, timeout=1200)
+    proc = subprocess.run([sys.executable, "-c", CHILD, *cases], capture_output=True,
+                          text=True, env=env, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [s for s in proc.stdout.splitlines() if s.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT "):])
 
 
-@pytest.mark.parametrize("case", ["lattice3d", "sedov2d", "blast1d", "chunked"])
-def test_a_run_on_four_devices_equals_the_run_on_one(sharded, case):
-    r = sharded[case]
+@pytest.fixture(scope="module")
+def sharded():
+    return four_devices("lattice3d", "blast1d")
+
+
+def check_equal(r, case):
     assert r["devices"] == 4  # the particles really were split
     assert r["steps"][0] == r["steps"][1] and r["steps"][0] > 5
     assert r["builds"][0] == r["builds"][1] and r["frames"][0] == r["frames"][1]
     for k, d in r["diff"].items():
         # each row sums over its own slots in the same order on either layout; only the
-        # sums over all particles may differ, at round-off (and the chunked case's rows,
-        # summed in chunks on one device, agree with the rows at once to 1e-13)
+        # sums over all particles may differ, at round-off (and the lattice's rows, summed
+        # in chunks on one device, agree with the rows at once to 1e-13)
         assert d <= 1e-12 * r["scale"][k], (case, k, d)
 
 
+@pytest.mark.parametrize("case", ["lattice3d", "blast1d"])
+def test_a_run_on_four_devices_equals_the_run_on_one(sharded, case):
+    check_equal(sharded[case], case)
+
+
+@pytest.mark.slow
+def test_a_blast_on_four_devices_equals_the_run_on_one():
+    check_equal(four_devices("sedov2d")["sedov2d"], "sedov2d")
+
+
 def test_a_sharded_run_takes_its_rows_at_once(sharded):
-    assert sharded["chunked"]["row_chunk"] == [100, 0]
+    assert sharded["lattice3d"]["row_chunk"] == [100, 0]
 
 
 def test_the_lattice_run_rebuilds_its_list(sharded):
