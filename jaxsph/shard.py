@@ -23,7 +23,7 @@ faces need another device's fields.
 
     mesh = jaxsph.shard.particle_mesh(4)
     p = jaxsph.shard.order_by_cell(scene.particles, scene.physics)
-    result = jaxsph.run(p, scene.params, scene.physics, t_end, mesh=mesh)
+    result = jaxsph.run_particles(p, scene.params, scene.physics, t_end, mesh=mesh)
 
 On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (set before jax is
 imported) makes four host devices of one machine's cores.
