@@ -43,10 +43,12 @@ def write_json(name: str, payload: dict) -> Path:
     return path
 
 
-def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=None):
+def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=None,
+                   place=None):
     """A production chunk of ``steps`` steps (no observation), compiled at ``particles``:
     ``(compiled, state, nbrs, t_end, dt_min, compile_s)``; ``compiled(state, nbrs, params,
-    t_end, dt_min)`` runs it. Prepares (allocates the list) unless ``search, nbrs`` given."""
+    t_end, dt_min)`` runs it. Prepares (allocates the list) unless ``search, nbrs`` given;
+    ``place`` (:func:`jaxsph.shard.placer`) puts the particles, list and state on a mesh."""
     import time
 
     import jax
@@ -57,8 +59,10 @@ def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=Non
 
     if search is None:
         particles, search, nbrs = jaxsph.prepare(particles, params, physics)
-    state = jax.jit(bootstrap, static_argnames=("physics", "search"))(
-        particles, nbrs, params, physics=physics, search=search)
+    place = place or (lambda tree: tree)
+    particles, nbrs = place(particles), place(nbrs)
+    state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
+        particles, nbrs, params, physics=physics, search=search))
     chunk = jax.jit(make_chunk(physics, search, steps, with_observe=False))
     t_end = jnp.asarray(1e9, physics.dtype)
     dt_min = jnp.asarray(0.0, physics.dtype)

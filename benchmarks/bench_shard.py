@@ -34,11 +34,10 @@ from _common import machine, median, table, write_json
 def child(n: int, mesh_size: int, steps: int, repeats: int, reference: str,
           row_chunk: int | None) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
+    from _common import compiled_chunk
 
     import jaxsph
-    from jaxsph.integrate import bootstrap, make_chunk
     from jaxsph.shard import order_by_cell, particle_mesh, physics_for, placer
 
     kw = {} if row_chunk is None else {"row_chunk": row_chunk}
@@ -47,15 +46,8 @@ def child(n: int, mesh_size: int, steps: int, repeats: int, reference: str,
     physics, params = physics_for(scene.physics, mesh), scene.params
     p = order_by_cell(scene.particles, physics)
     p, search, nbrs = jaxsph.prepare(p, params, physics)
-    place = placer(mesh, p.n)
-    p, nbrs = place(p), place(nbrs)
-    state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
-        p, nbrs, params, physics=physics, search=search))
-    t_end, dt_min = jnp.asarray(1e9, physics.dtype), jnp.asarray(0.0, physics.dtype)
-    t0 = time.perf_counter()
-    fn = jax.jit(make_chunk(physics, search, steps, with_observe=False)).lower(
-        state, nbrs, params, t_end, dt_min).compile()
-    compile_s = time.perf_counter() - t0
+    fn, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(
+        p, params, physics, steps, search, nbrs, place=placer(mesh, p.n))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

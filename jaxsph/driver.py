@@ -339,7 +339,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
             carries the last good state and the frames so far.
     """
     check_run_args(t_end, fixed_dt, chunk_steps)
-    place = placer(mesh, particles.n) if mesh is not None else placer(None, 0)
+    place = placer(mesh, None if mesh is None else particles.n)
     physics = physics_for(physics, mesh)
     settings = neighbor or NeighborSettings()
     stats = RunStats()

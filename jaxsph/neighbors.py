@@ -822,18 +822,22 @@ def _host_displacement(physics: Physics, pos: np.ndarray, a: np.ndarray,
     return d
 
 
+def _within(physics: Physics, pos: np.ndarray, a: np.ndarray, b: np.ndarray,
+            c: np.ndarray) -> np.ndarray:
+    """Host: ``[pairs]`` whether each pair ``(a, b)`` lies within ``max(c_a, c_b)``."""
+    d = _host_displacement(physics, pos, a, b)
+    lim = np.maximum(c[a], c[b])
+    return np.sum(d * d, axis=1) < lim * lim
+
+
 def _host_compact_count(physics: Physics, pos: np.ndarray, h: np.ndarray, margin: float,
                         a: np.ndarray, b: np.ndarray) -> int:
     """Host: how many of the pairs ``(a, b)`` lie within ``max(c_a, c_b)``, ``c = support *
     margin * h`` (what :func:`jaxsph.pairs.compact_block` keeps of a fresh list)."""
     c = physics.kernel_obj.support * margin * np.asarray(h, np.float64)
-    total = 0
-    for s in range(0, a.size, _HOST_PAIRS):  # in pieces: a displacement is 24 bytes a pair
-        aa, bb = a[s:s + _HOST_PAIRS], b[s:s + _HOST_PAIRS]
-        d = _host_displacement(physics, pos, aa, bb)
-        lim = np.maximum(c[aa], c[bb])
-        total += int(np.sum(np.sum(d * d, axis=1) < lim * lim))
-    return total
+    # in pieces: a displacement is 24 bytes a pair
+    return sum(int(np.sum(_within(physics, pos, a[s:s + _HOST_PAIRS], b[s:s + _HOST_PAIRS], c)))
+               for s in range(0, a.size, _HOST_PAIRS))
 
 
 # "auto" compacts the pairs for the physics passes where the list's slots exceed the
@@ -1089,15 +1093,12 @@ def list_stats(search: NeighborSearch, nbrs: NeighborList, h: Array) -> dict:
     idx = np.asarray(nbrs.idx)
     n = idx.shape[0]
     pos = np.asarray(nbrs.position, np.float64)
-    hh = np.asarray(h, np.float64)
-    support = search.physics.kernel_obj.support
+    c = search.physics.kernel_obj.support * np.asarray(h, np.float64)
     real = np.zeros(n, np.int64)
     listed = np.zeros(n, np.int64)
 
     def count(a, b):
-        d = _host_displacement(search.physics, pos, a, b)
-        lim = support * np.maximum(hh[a], hh[b])
-        real[:] += np.bincount(a[np.sum(d * d, axis=1) < lim * lim], minlength=n)
+        real[:] += np.bincount(a[_within(search.physics, pos, a, b, c)], minlength=n)
         listed[:] += np.bincount(a, minlength=n)
 
     step = max(1, _HOST_PAIRS // max(idx.shape[1], 1))

@@ -82,7 +82,7 @@ def check_mesh(mesh: Mesh, n: int) -> None:
                          f"devices: use a multiple of {mesh.size} particles")
 
 
-def placer(mesh: Mesh | None, n: int):
+def placer(mesh: Mesh | None, n: int | None):
     """``place(tree)``: every array leaf of ``tree`` whose leading axis has ``n`` entries
     split over ``mesh`` along it, every other leaf replicated (identity where ``mesh`` is
     None). Leaves already placed so are not copied."""
