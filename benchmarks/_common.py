@@ -72,12 +72,12 @@ def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=Non
 
 
 def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int,
-                steps: int = 0, physics=None, search=None):
+                steps: int = 0, physics=None, search=None, builds: list | None = None):
     """Run a :func:`compiled_chunk` ``repeats`` times from ``state``: ``(wall seconds of each
     run, final state, final list, re-allocations)``. A run that overflows the neighbour
     list is re-run, untimed for the new compilation, on a list re-allocated as the driver
     does (when ``steps``, the chunk's, ``physics`` and ``search`` are given); any other
-    status is an error."""
+    status is an error. ``builds``, if given, gets each timed run's list builds."""
     import time
 
     import jax
@@ -104,5 +104,7 @@ def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int,
         if status != 0:
             raise RuntimeError(f"benchmark run raised status {status}")
         times.append(wall)
+        if builds is not None:
+            builds.append(int(out[1].builds) - int(nb.builds))
         s, nb = out[0], out[1]
     return times, s, nb, grown

@@ -30,10 +30,16 @@ def cache_dir() -> Path:
 
 
 def enable_compilation_cache(path: str | Path | None = None,
-                             min_compile_seconds: float = 0.5) -> Path | None:
+                             min_compile_seconds: float = 0.0) -> Path | None:
     """Turn on JAX's persistent compilation cache (programs that took longer than
-    ``min_compile_seconds`` to compile). Returns the directory, or None where it cannot
-    be created (the run goes on without a cache)."""
+    ``min_compile_seconds`` to compile; by default every program). Returns the directory,
+    or None where it cannot be created (the run goes on without a cache).
+
+    Every program, not only the long compilations: the set-up's many small ones (the list
+    allocation, the first h solve, the bootstrap) added about 1 s to a second ``jaxsph run
+    sod`` when only those over 0.5 s were kept (``benchmarks/bench_cli_sod.py``, medians of
+    3: the process 6.25 s -> 5.20 s, setup 1.62 s -> 0.96 s); the default Sod run keeps 30
+    files, 0.5 MB."""
     import jax
 
     where = Path(path) if path is not None else cache_dir() / "xla"

@@ -98,6 +98,9 @@ def round_capacity(x: float, minimum: int = 4) -> int:
         k += 1
 
 
+DEFAULT_SKIN = {1: 0.3, 2: 0.1, 3: 0.1}  # NeighborSettings.skin = None, by dimension
+
+
 @dataclass(frozen=True)
 class NeighborSettings:
     """Sizing of the neighbour list.
@@ -106,7 +109,9 @@ class NeighborSettings:
         capacity_multiplier: headroom of every buffer over the count at allocation.
         cutoff_margin: room for each particle's h to grow before its pairs must be
             re-listed (the base margin above); a step that outgrows it is re-run with more.
-        skin: room for particles to move, as a fraction of each particle's reach.
+        skin: room for particles to move, as a fraction of each particle's reach. None (the
+            default): :data:`DEFAULT_SKIN` for the dimension, 0.3 in 1-D and 0.1 in 2-D and
+            3-D (:meth:`for_dim`).
         method: "auto" (cell list where it fits and the system is not tiny), "cell" or
             "brute" (every particle tests every other, O(n^2)).
         blast: the flow is a blast (its hot centre's h grows many-fold while the gas it
@@ -120,12 +125,20 @@ class NeighborSettings:
             range of h, or a list padded for a few long rows).
 
     The defaults (margin 1.05, skin 0.1) were measured on the 32^3 box of
-    ``benchmarks/bench_box3d.py``.
+    ``benchmarks/bench_box3d.py``. In 1-D the skin is 0.3: a 1-D row is short, so the wider
+    skin costs a few slots, and the shocked gas of a tube crosses a tenth of a reach in one
+    or two steps. Measured (``jaxsph.run`` on the scene's defaults, float64):
+
+    - Sod, 1940 steps: 645 list builds and one re-allocation (a second compilation) at skin
+      0.1, 252 builds and none at 0.3; run 1.70 s -> 1.30 s, compile 6.3 s -> 2.4 s, the
+      same L1(rho) to the digits printed. Skin 0.6: 154 builds, 1.37 s; 1.0: 1.9 s.
+    - the blast between walls, 9539 steps: 6694 builds at 0.1, 2411 at 0.3; run 10.0 s ->
+      5.6 s, L1(rho) equal to 1e-11 relative.
     """
 
     capacity_multiplier: float = 1.25
     cutoff_margin: float = 1.05
-    skin: float = 0.1
+    skin: float | None = None
     method: str = "auto"
     blast: bool = False
     compact: str = "auto"
@@ -135,12 +148,17 @@ class NeighborSettings:
             raise ValueError(f"capacity_multiplier must be >= 1, got {self.capacity_multiplier}")
         if not self.cutoff_margin > 1.0:
             raise ValueError(f"cutoff_margin must be > 1, got {self.cutoff_margin}")
-        if not self.skin >= 0.0:
+        if self.skin is not None and not self.skin >= 0.0:
             raise ValueError(f"skin must be >= 0, got {self.skin}")
         if self.method not in ("auto", "cell", "brute"):
             raise ValueError(f"method must be 'auto', 'cell' or 'brute', got {self.method!r}")
         if self.compact not in ("auto", "on", "off"):
             raise ValueError(f"compact must be 'auto', 'on' or 'off', got {self.compact!r}")
+
+    def for_dim(self, dim: int) -> NeighborSettings:
+        """These settings with the skin resolved for ``dim`` (:data:`DEFAULT_SKIN` where
+        None); :func:`allocate` resolves it, so every search holds a number."""
+        return self if self.skin is not None else replace(self, skin=DEFAULT_SKIN[dim])
 
 
 def make_space(physics: Physics):
@@ -924,7 +942,7 @@ def allocate(physics: Physics, position: Array, h: Array,
     """
     from .pairs import COMPACT_FULL, GHOSTS_FULL, count_ghost_rows
 
-    settings = settings or NeighborSettings()
+    settings = (settings or NeighborSettings()).for_dim(physics.dim)
     margin = float(settings.cutoff_margin if margin is None else margin)
     states = [(np.asarray(position, np.float64), np.asarray(h, np.float64))] + [
         (np.asarray(p, np.float64), np.asarray(q, np.float64)) for p, q in also]

@@ -122,7 +122,9 @@ def test_sod_raises_alpha_at_the_shock_only(tmp_path):
 @pytest.mark.slow
 def test_the_switch_keeps_a_shear_flows_energy():
     # Measured (benchmarks/options.py, Gresho n = 64, t = 1): 85.6 % of the kinetic energy
-    # kept with cd10 (L1(v_phi) 0.036), 75.3 % with mm97 (0.060).
-    m = jaxsph.run("gresho", n=64, viscosity_switch="cd10").summary["metrics"]
-    assert m["kinetic_energy_kept"] > 0.8
-    assert m["l1_v_phi"] < 0.045
+    # kept with cd10 (L1(v_phi) 0.036), 75.3 % with mm97 (0.060). The test runs n = 32
+    # (41 s -> 6 s): measured 74.1 % kept, L1(v_phi) 0.066 (mm97 there: 48.4 %, 0.130; no
+    # switch: 16.5 %, 0.230).
+    m = jaxsph.run("gresho", n=32, viscosity_switch="cd10").summary["metrics"]
+    assert m["kinetic_energy_kept"] > 0.7
+    assert m["l1_v_phi"] < 0.08

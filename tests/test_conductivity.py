@@ -146,10 +146,11 @@ def test_price2008_flattens_the_pressure_blip_at_sods_contact():
 @pytest.mark.slow
 def test_price2008_flattens_the_pressure_of_the_square():
     # Measured (benchmarks/options.py, n = 64, t = 1): max |P - p|/p 0.381 -> 0.072,
-    # L1(P)/p 0.036 -> 0.015.
+    # L1(P)/p 0.036 -> 0.015. The test runs n = 32 (81 s -> 17 s): measured 0.417 -> 0.069
+    # and 0.064 -> 0.018.
     import jaxsph
 
-    m = {c: jaxsph.run("square", n=64, conductivity=c).summary["metrics"]
+    m = {c: jaxsph.run("square", n=32, conductivity=c).summary["metrics"]
          for c in (None, "price2008")}
     assert m["price2008"]["max_p_deviation"] < 0.3 * m[None]["max_p_deviation"]
     assert m["price2008"]["l1_p_relative"] < 0.6 * m[None]["l1_p_relative"]

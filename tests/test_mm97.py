@@ -82,11 +82,12 @@ def test_sod_switch_holds_alpha_at_the_shock_only(tmp_path):
 @pytest.mark.slow
 def test_the_switch_keeps_a_shear_flows_energy():
     # Measured (benchmarks/options.py, Gresho n = 64, t = 1): 75.3 % of the kinetic energy
-    # kept with mm97, 35.8 % with no switch.
-    kept = {s: jaxsph.run("gresho", n=64, viscosity_switch=s).summary["metrics"]
+    # kept with mm97, 35.8 % with no switch. The test runs n = 32 (8x cheaper; 92 s -> 13 s),
+    # where the coarser vortex keeps less either way: measured 48.4 % and 16.5 %.
+    kept = {s: jaxsph.run("gresho", n=32, viscosity_switch=s).summary["metrics"]
             ["kinetic_energy_kept"] for s in (None, "mm97")}
-    assert kept[None] < 0.45
-    assert kept["mm97"] > 0.7
+    assert kept[None] < 0.25
+    assert kept["mm97"] > 0.4
 
 
 def test_mm97_balsara_scales_the_switched_viscosity_by_balsaras_factor():

@@ -12,7 +12,8 @@ from jaxsph.pairs import make_pairs
 from jaxsph.physics.density import compute_density
 from jaxsph.state import Physics
 
-REACH = 2.0 * 1.05 * 1.1  # M4 support x default margin x (1 + default skin), written out
+# M4 support x default margin x (1 + the default skin of the dimension), written out
+REACH = {1: 2.0 * 1.05 * 1.3, 2: 2.0 * 1.05 * 1.1, 3: 2.0 * 1.05 * 1.1}
 
 
 def _min_image(d, box, periodic):
@@ -68,7 +69,7 @@ def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
     if spread < 0 and dim > 1:
         assert len(search.large) >= 2  # large rows in several levels
     assert int(nbrs.overflow) == 0
-    R = REACH * h
+    R = REACH[dim] * h
     lim = np.maximum(R[:, None], R[None, :])
     listed = _list_pairs(nbrs)
     assert listed == _brute_pairs(pos, lim, box, periodic)
@@ -79,7 +80,7 @@ def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
     assert _list_pairs(built) == listed
     support = 2.0 * np.maximum(h[:, None], h[None, :])
     update = jax.jit(search.update)
-    for scale in (0.2 * 0.1 * REACH * h.min(), 3.0 * base):
+    for scale in (0.2 * 0.1 * REACH[dim] * h.min(), 3.0 * base):
         moved = pos + rng.normal(0, scale, pos.shape)
         moved = np.where(periodic, np.mod(moved, box), moved)
         h2 = h * rng.uniform(0.95, 1.0, n)
@@ -293,7 +294,7 @@ def test_compacted_pairs_are_the_listed_pairs_inside_their_supports(dim, boundar
     search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h),
                             NeighborSettings(method="cell", compact="on"))
     assert search.compact > 0
-    moved = pos + rng.normal(0, 0.02 * 0.1 * REACH * h.min(), pos.shape)  # within the skin
+    moved = pos + rng.normal(0, 0.02 * 0.1 * REACH[dim] * h.min(), pos.shape)  # within the skin
     moved = np.where(periodic, np.mod(moved, box), moved)
     nb = jax.jit(search.update)(jnp.asarray(moved), jnp.asarray(h), nbrs)
     blk, bits = jax.jit(lambda x, nb: compact_block(x, nb, search))(jnp.asarray(moved), nb)
@@ -370,3 +371,22 @@ def test_compacted_physics_equals_the_list_blocks(boundary):
     for k in ("alpha", "beta"):
         assert float(getattr(gb, k)) != 0.0
         assert float(getattr(ga, k)) == pytest.approx(float(getattr(gb, k)), rel=1e-10)
+
+
+def test_the_default_skin_follows_the_dimension():
+    """skin None: 0.3 in 1-D, 0.1 in 2-D and 3-D, resolved by allocate into the search (and
+    so into every reach and rebuild test); a skin given is kept in any dimension."""
+    assert NeighborSettings().skin is None
+    assert [NeighborSettings().for_dim(d).skin for d in (1, 2, 3)] == [0.3, 0.1, 0.1]
+    assert NeighborSettings(skin=0.2).for_dim(1).skin == 0.2
+    with pytest.raises(ValueError, match="skin must be >= 0"):
+        NeighborSettings(skin=-0.1)
+    for dim, want in ((1, 0.3), (2, 0.1)):
+        pos = (np.arange(40) + 0.5)[:, None] / 40 if dim == 1 else np.stack(
+            np.meshgrid(*[(np.arange(12) + 0.5) / 12] * 2, indexing="ij"), -1).reshape(-1, 2)
+        h = np.full(len(pos), 1.2 / (40 if dim == 1 else 12))
+        search, nbrs = allocate(Physics(dim=dim, box=(1.0,) * dim), jnp.asarray(pos),
+                                jnp.asarray(h))
+        assert search.settings.skin == want
+        np.testing.assert_allclose(np.asarray(search.radius(jnp.asarray(h), 1.05)),
+                                   2.0 * 1.05 * (1.0 + want) * h, rtol=1e-14)

@@ -83,7 +83,7 @@ def four_devices(*cases):
 
 @pytest.fixture(scope="module")
 def sharded():
-    return four_devices("lattice3d", "blast1d")
+    return four_devices("lattice3d")
 
 
 def check_equal(r, case):
@@ -97,14 +97,17 @@ def check_equal(r, case):
         assert d <= 1e-12 * r["scale"][k], (case, k, d)
 
 
-@pytest.mark.parametrize("case", ["lattice3d", "blast1d"])
-def test_a_run_on_four_devices_equals_the_run_on_one(sharded, case):
-    check_equal(sharded[case], case)
+def test_a_run_on_four_devices_equals_the_run_on_one(sharded):
+    check_equal(sharded["lattice3d"], "lattice3d")
 
 
 @pytest.mark.slow
-def test_a_blast_on_four_devices_equals_the_run_on_one():
-    check_equal(four_devices("sedov2d")["sedov2d"], "sedov2d")
+def test_blasts_on_four_devices_equal_the_runs_on_one():
+    """The 2-D Sedov blast and the 1-D blast between walls (in the slow set: together with
+    the lattice they took the default run's test_shard to 54 s)."""
+    r = four_devices("sedov2d", "blast1d")
+    for case in ("sedov2d", "blast1d"):
+        check_equal(r[case], case)
 
 
 def test_a_sharded_run_takes_its_rows_at_once(sharded):
