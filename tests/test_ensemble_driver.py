@@ -41,7 +41,7 @@ def test_batch_recovers_for_all_and_reports_a_failed_member():
     scenes = [make_scene("sod", n=200, p_left=p, alpha=a)
               for p, a in zip(p_left, alphas, strict=True)]
     physics = scenes[0].physics
-    tight = NeighborSettings(capacity_multiplier=1.0)
+    tight = NeighborSettings(capacity_multiplier=1.0, skin=0.1)  # 1-D: 0.3 by default
     kw = dict(fixed_dt=2e-4, chunk_steps=50, neighbor=tight)
     res = run_batch([s.particles for s in scenes], [s.params for s in scenes], physics, 0.05,
                     save_times=[0.02], **kw)

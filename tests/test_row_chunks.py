@@ -122,9 +122,11 @@ def _walled_case():
     return search, whole, derivs, jnp.asarray(pos)
 
 
+@pytest.mark.slow
 def test_3d_walls_and_varied_h_in_chunks_equal_all_rows():
     """CALCFORCE in a walled 3-D box with widely varying h (ghosts, large levels) in chunks
-    of 100 rows equals all rows at once to 1e-12."""
+    of 100 rows equals all rows at once to 1e-12. (Slow: 24 s; the default run keeps the
+    3-D lattice and Sod in chunks.)"""
     search, whole, derivs, x = _walled_case()
     f = jax.jit(derivs, static_argnums=0)
     params = Params.create(alpha=1.0, beta=2.0)

@@ -102,11 +102,12 @@ def test_tuning_gradient_matches_finite_differences():
     _fd_check(300, rtol=2e-6)
 
 
+@pytest.mark.slow
 def test_gradients_of_the_options_constants_match_finite_differences():
     """The conductivity's alpha_u and the mm97 switch's alpha_min and sigma (its per-particle
     alpha is state carried through the scan), 300 fixed steps of Sod. (alpha_min's
     derivative met central differences to 3.2e-6, hence 5e-6 here; forward and reverse mode
-    agree to 1e-9.)"""
+    agree to 1e-9.) Slow: 30 s; the default run keeps alpha and beta's check."""
     _fd_check(300, rtol=5e-6, names=("alpha", "alpha_u", "alpha_min", "sigma"),
               p_left=False, conductivity="price2008", viscosity_switch="mm97")
 
