@@ -43,6 +43,22 @@ def write_json(name: str, payload: dict) -> Path:
     return path
 
 
+def timed(fn, *args, repeats: int) -> float:
+    """Median wall seconds of ``fn(*args)`` over ``repeats`` calls, after one call that
+    compiles and warms it (each call waited for with ``block_until_ready``)."""
+    import time
+
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        walls.append(time.perf_counter() - t0)
+    return median(walls)
+
+
 def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=None,
                    place=None):
     """A production chunk of ``steps`` steps (no observation), compiled at ``particles``:

@@ -29,11 +29,10 @@ row chunks' ``lax.map`` by their number.) Prints a table and writes
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import numpy as np
-from _common import compiled_chunk, machine, median, table, time_chunks, write_json
+from _common import compiled_chunk, machine, median, table, time_chunks, timed, write_json
 
 import jaxsph
 from jaxsph.integrate import make_step
@@ -41,16 +40,6 @@ from jaxsph.neighbors import list_stats
 from jaxsph.pairs import make_pairs
 from jaxsph.physics.density import compute_density
 from jaxsph.physics.forces import calcforce
-
-
-def timed(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())  # the first call compiles
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return median(times)
 
 
 def _setup(n: int, precision: str, noise: float, steps: int):
@@ -81,12 +70,12 @@ def at_rest(n: int, precision: str, repeats: int, steps: int) -> dict:
     info = list_stats(search, nbrs, h)
     return {
         "particles": p.n, "neighbours": info["real_mean"], "slots": info["slots"],
-        "density_s": timed(lambda: dens_j(x, m, h, nbrs), repeats),
-        "calcforce_s": timed(lambda: force_j(x, v, e, m, h, nbrs, params), repeats),
-        "step_s": timed(lambda: step_j(state, nb0, params, t_end)[0], repeats),
-        "build_s": timed(lambda: build_j(x, h, nbrs), repeats),
+        "density_s": timed(lambda: dens_j(x, m, h, nbrs), repeats=repeats),
+        "calcforce_s": timed(lambda: force_j(x, v, e, m, h, nbrs, params), repeats=repeats),
+        "step_s": timed(lambda: step_j(state, nb0, params, t_end)[0], repeats=repeats),
+        "build_s": timed(lambda: build_j(x, h, nbrs), repeats=repeats),
         "chunk_step_s": timed(lambda: compiled(state, nb0, params, t_end, dt_min)[0],
-                              repeats) / steps}
+                              repeats=repeats) / steps}
 
 
 def production(n: int, precision: str, repeats: int, steps: int) -> dict:

@@ -30,12 +30,11 @@ and at the engine's defaults. Usage::
 from __future__ import annotations
 
 import argparse
-import time
 from dataclasses import replace
 
 import jax
 import numpy as np
-from _common import machine, table, write_json
+from _common import machine, table, timed, write_json
 
 import jaxsph
 from jaxsph.batch import ENSEMBLE_NEIGHBORS, _fitting, batch_lists, run_batch, stack
@@ -45,16 +44,6 @@ from jaxsph.scenes.base import make_scene
 
 SETTINGS = {"engine": NeighborSettings(capacity_multiplier=2.0),
             "ensemble": replace(ENSEMBLE_NEIGHBORS, capacity_multiplier=2.0)}
-
-
-def _timed(fn, *args, repeats):
-    jax.block_until_ready(fn(*args))  # compiled and warm
-    walls = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        walls.append(time.perf_counter() - t0)
-    return float(np.median(walls))
 
 
 def members_of(flow: str, m: int, args):
@@ -82,10 +71,10 @@ def measure(flow: str, m: int, label: str, args) -> dict:
 
     loop_fn = jax.jit(single)
     k = min(args.loop_members, m)
-    loop_s = _timed(lambda: [loop_fn(*member(i)) for i in range(k)], repeats=args.repeats) / k
+    loop_s = timed(lambda: [loop_fn(*member(i)) for i in range(k)], repeats=args.repeats) / k
     ens_fn = jax.jit(lambda p, q, nb: jaxsph.simulate_ensemble(p, q, physics, search, nb,
                                                                 steps, fixed_dt=dt))
-    ens_s = _timed(ens_fn, batch, params_b, nbrs_b, repeats=args.repeats) / m
+    ens_s = timed(ens_fn, batch, params_b, nbrs_b, repeats=args.repeats) / m
     state, nb_out = ens_fn(batch, params_b, nbrs_b)
     status = [simulation_status(*jax.tree.map(lambda x, i=i: x[i], (state, nb_out)), search,
                                 physics) for i in range(m)]
@@ -102,7 +91,7 @@ def measure(flow: str, m: int, label: str, args) -> dict:
                np.asarray(state.particles.position[0])
                - np.asarray(one_state.particles.position))))}
     if m <= args.vmap_max and label == "engine":
-        vm_s = _timed(jax.jit(jax.vmap(single)), batch, params_b, nbrs_b,
+        vm_s = timed(jax.jit(jax.vmap(single)), batch, params_b, nbrs_b,
                       repeats=args.repeats) / m
         row["vmap_ms"] = 1e3 * vm_s
         row["vmap_vs_loop"] = loop_s / vm_s
