@@ -98,6 +98,9 @@ def cmd_run(args, import_s: float) -> int:
     if args.t_end is not None:
         overrides["t_end"] = args.t_end
     out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}")
+    from .plot import preload
+
+    preload()  # the plot's import overlaps the run
     res = api.run(args.scene, precision=args.precision, out=out, progress=not args.quiet,
                   timings={"import_s": import_s}, save_every=args.save_every, **overrides)
     print_summary(res.summary)
@@ -394,7 +397,26 @@ def entry() -> int:
         from jaxsph.cache import drop_loader_lines
 
         drop_loader_lines()
-    return main()
+    rc = main()
+    quick_exit(rc)
+    return rc
+
+
+def quick_exit(rc: int) -> None:
+    """End the process now, with what an orderly exit does that matters here: the streams
+    flushed and the exit handlers run (the standard error's filter drains its pipe, h5py
+    and logging close). The interpreter's own teardown, freeing every module and jax's
+    compiled programs and thread pools, took 0.4-0.5 s after a Sod run: a tenth of a warm
+    ``jaxsph run sod``. Every file the command writes is closed before it returns."""
+    import atexit
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    atexit._run_exitfuncs()
+    os._exit(rc)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -165,6 +165,12 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     Returns ``(particles, search, nbrs)`` with h converged (adaptive h) and a list whose
     margins cover every particle's support. The list is re-allocated after the solve only
     where h moved past its margin or by more than 10 % (which would oversize it).
+
+    Where the solve moved h past the first list's margin, the list for the next solve
+    keeps the first one's sizes where they suffice (``allocate(previous=...)``), so that
+    solve reuses the program compiled for the first (a new size would trace and compile
+    it again: about 0.3 s warm, 0.9 s cold for Sod); the run's own list is then allocated
+    afresh at the converged h, sized as if h had been right from the start.
     """
     validate_particles(particles, physics)
     validate_params(params)
@@ -173,11 +179,13 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     search, nbrs = allocate(physics, particles.position, particles.smoothing_length, settings)
     if not physics.adaptive_h:
         return particles, search, nbrs
+    fresh = True  # the list was sized for its own h (not kept from an earlier one)
     for _ in range(20):
         h, res, bits = _converge_h(particles, nbrs, physics, search)
         if int(bits):  # a pair block was full: its pairs were cut short, so h is not valid
             search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
                                     settings, previous=search, grow=int(bits))
+            fresh = False
             continue
         if not np.isfinite(float(res)):
             raise ValueError("the initial smoothing-length solve gave a non-finite value; "
@@ -186,10 +194,11 @@ def prepare(particles: Particles, params: Params, physics: Physics,
                               particles.internal_energy, particles.mass, h, particles.alpha)
         ratio = np.asarray(h / nbrs.h)
         if (ratio.max() <= settings.cutoff_margin and float(res) <= physics.h_tolerance):
-            if ratio.min() < 0.9:
+            if ratio.min() < 0.9 or not fresh:
                 search, nbrs = allocate(physics, particles.position, h, settings)
             return particles, search, nbrs
-        search, nbrs = allocate(physics, particles.position, h, settings)
+        search, nbrs = allocate(physics, particles.position, h, settings, previous=search)
+        fresh = False
     raise ValueError(f"the initial smoothing-length solve did not reach h_tol = "
                      f"{physics.h_tolerance:g} within 20 list rebuilds (residual "
                      f"{float(res):.3g})")

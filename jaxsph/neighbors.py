@@ -55,7 +55,14 @@ Axes follow the boundaries of :mod:`jaxsph.boundary`: periodic axes wrap (minimu
 open and wall axes use a grid over the particles' bounding box. Positions that leave that box
 are still found (jax-md hashes cell indices modulo the grid, so neighbours stay in adjacent
 cells); the crowding it causes is caught by the cell-capacity flag and the host re-allocates
-over the new bounding box. 1-D lines are embedded in a 2-D grid one cell row high.
+over the new bounding box.
+
+1-D lines ("auto") are searched in x order instead: each build sorts the line, and every
+row's candidates are the ``window`` particles on either side of it, plus one more each side
+that checks nothing was missed (:func:`_window_candidates`); h may vary along the line as it
+likes. Measured on Sod (1440 particles, float64): a build took 2.7 ms with cells (each row
+tested 360 candidates, for about 6 listed pairs, in a 2-D grid one cell row high, which
+``method="cell"`` still uses) and 1.3 ms in a window of 20; the run 1.46 s -> 1.23 s.
 
 ``allocate`` runs on the host (it sizes the buffers); ``update`` and ``build`` run anywhere
 (jit, vmap, scan). Overflow bits travel in the list and the integrator checks them on the host
@@ -112,8 +119,10 @@ class NeighborSettings:
         skin: room for particles to move, as a fraction of each particle's reach. None (the
             default): :data:`DEFAULT_SKIN` for the dimension, 0.3 in 1-D and 0.1 in 2-D and
             3-D (:meth:`for_dim`).
-        method: "auto" (cell list where it fits and the system is not tiny), "cell" or
-            "brute" (every particle tests every other, O(n^2)).
+        method: "auto" (in 1-D the sorted window; else a cell list where it fits and the
+            system is not tiny), "cell", "window" (1-D only: each particle tests the
+            particles next to it in x order, see :func:`_window_candidates`) or "brute"
+            (every particle tests every other, O(n^2)).
         blast: the flow is a blast (its hot centre's h grows many-fold while the gas it
             sweeps up crowds the cells): when particles first reach past a cell, every
             buffer is sized for what follows at once, not grown step by step (each
@@ -150,8 +159,9 @@ class NeighborSettings:
             raise ValueError(f"cutoff_margin must be > 1, got {self.cutoff_margin}")
         if self.skin is not None and not self.skin >= 0.0:
             raise ValueError(f"skin must be >= 0, got {self.skin}")
-        if self.method not in ("auto", "cell", "brute"):
-            raise ValueError(f"method must be 'auto', 'cell' or 'brute', got {self.method!r}")
+        if self.method not in ("auto", "cell", "window", "brute"):
+            raise ValueError(f"method must be 'auto', 'cell', 'window' or 'brute', got "
+                             f"{self.method!r}")
         if self.compact not in ("auto", "on", "off"):
             raise ValueError(f"compact must be 'auto', 'on' or 'off', got {self.compact!r}")
 
@@ -251,6 +261,10 @@ class NeighborSearch:
         ghost_capacity: per wall image, rows of near-wall particles (see :mod:`jaxsph.pairs`).
         compact: pairs of the compacted block the physics passes run on (0: none; they run
             on the list's blocks).
+        window: 1-D only (with ``grid`` None): each row's candidates are the ``window``
+            particles on either side of it in x order, and the next one on each side is
+            the check that none was missed (0: no window; with ``grid`` None, every
+            particle is a candidate).
     """
 
     physics: Physics
@@ -263,6 +277,7 @@ class NeighborSearch:
     transposed: int = 0
     ghost_capacity: tuple[int, ...] = field(default=())
     compact: int = 0
+    window: int = 0
 
     @property
     def large_capacity(self) -> int:
@@ -351,6 +366,58 @@ def _cell_candidates(grid: CellGrid, position: Array, dim: int,
     flat = jnp.sum(cell_of * jnp.asarray(mult)[None, None, :], axis=-1)  # [R, S]
     ids = cl.id_buffer.reshape(-1, grid.capacity)[flat]  # [R, S, capacity]
     return ids.reshape(own.shape[0], -1), cl.did_buffer_overflow
+
+
+def _line_order(physics: Physics, x: np.ndarray | Array, xp=np):
+    """``(order, rank)`` of a 1-D line's particles along x (periodic: on the circle, x
+    taken modulo the box); ``xp`` is numpy (host) or jax.numpy (the compiled build)."""
+    if physics.boundary[0][0] == "periodic":
+        x = xp.mod(x, physics.box[0])
+    n = x.shape[0]
+    order = xp.argsort(x).astype(xp.int32)
+    if xp is np:
+        rank = np.empty(n, np.int32)
+        rank[order] = np.arange(n, dtype=np.int32)
+    else:
+        rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
+    return order, rank
+
+
+def _window_candidates(search: NeighborSearch, position: Array) -> tuple[Array, Array]:
+    """1-D: ``(cand [n, 2 W + 2], outer [2 W + 2])``, every particle's ``W + 1`` nearest
+    particles in x order on either side (``W = search.window``; ``n`` past an open end),
+    and which columns are the outermost ones (offset ``W + 1``).
+
+    A pair listed within ``max(R_a, R_b)`` is missed only if some outermost candidate lies
+    within reach: along a sorted line, if a and c are more than W + 1 apart in order and
+    ``r_ac < R_c``, the particle W + 1 places from c towards a is nearer to c than a is, so
+    it lies within ``R_c`` too (on a periodic line, along the shorter arc, which holds any
+    pair since the reach is below half the box). The build flags that as ``CELLS_FULL``.
+    Rows are in particle order; each row's candidates run outward in x.
+    """
+    n = position.shape[0]
+    W = search.window
+    order, rank = _line_order(search.physics, position[:, 0], jnp)
+    offsets = np.concatenate([np.arange(-W - 1, 0), np.arange(1, W + 2)]).astype(np.int32)
+    at = rank[:, None] + jnp.asarray(offsets)[None, :]
+    if search.physics.boundary[0][0] == "periodic":
+        cand = order[jnp.mod(at, n)]
+    else:
+        cand = jnp.where((at >= 0) & (at < n), order[jnp.clip(at, 0, n - 1)], n)
+    return cand, np.abs(offsets) == W + 1
+
+
+def _window_need(physics: Physics, pos: np.ndarray, a: np.ndarray, b: np.ndarray) -> int:
+    """Host: the largest distance in x order (on the circle where periodic) of the pairs
+    ``(a, b)`` of a 1-D line: the window they need."""
+    if a.size == 0:
+        return 1
+    n = pos.shape[0]
+    _, rank = _line_order(physics, np.asarray(pos, np.float64)[:, 0])
+    d = np.abs(rank[a].astype(np.int64) - rank[b])
+    if physics.boundary[0][0] == "periodic":
+        d = np.minimum(d, n - d)
+    return int(d.max())
 
 
 def _select(search: NeighborSearch, position: Array, reach: Array, rows: Array,
@@ -510,8 +577,13 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     n_large = jnp.asarray(0, jnp.int32)
     entries, own = [], None
     if grid is None:
-        cand = jnp.broadcast_to(rows[None, :], (n, n))
+        if search.window:
+            cand, outer = _window_candidates(search, position)
+        else:
+            cand = jnp.broadcast_to(rows[None, :], (n, n))
         ok = _select(search, position, reach, rows, cand)
+        if search.window:  # an outermost candidate within reach: the window is too short
+            bits = bits | jnp.where(jnp.any(ok[:, outer]), CELLS_FULL, 0)
         counts = jnp.sum(ok, axis=1, dtype=jnp.int32)
         small_rows = (ok, cand)
     else:
@@ -767,9 +839,11 @@ def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray,
     the smaller reach does not find (``R_a <= r_ab < R_b``) is found by the other row and
     handed back to it: these few, gathered over all queries, join their rows at the end.
     """
+    n, dim = pos.shape
+    if dim == 1:
+        return _line_pairs(physics, pos, reach)
     from scipy.spatial import cKDTree
 
-    n, dim = pos.shape
     rows = int(rows or HOST_ROWS)
     x = np.array(pos, np.float64)
     reach = np.asarray(reach, np.float64)
@@ -818,6 +892,41 @@ def _host_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray,
         out_a.append(a)
         out_b.append(b)
     return np.concatenate(out_a), np.concatenate(out_b)
+
+
+def _line_pairs(physics: Physics, pos: np.ndarray, reach: np.ndarray):
+    """Host, 1-D: :func:`_host_pairs` by sorting (no k-d tree: importing scipy's costs
+    about 0.25 s, more than a 1-D line's whole allocation). Each particle takes the
+    particles within its own reach in x order (an interval of the sorted line, widened by
+    a relative 1e-9 for rounding, on the circle where periodic); the exact test keeps
+    those within ``max(R_a, R_b)``, and every pair found is listed both ways (a pair
+    within the larger of its two reaches is found by that particle)."""
+    n = pos.shape[0]
+    reach = np.asarray(reach, np.float64)
+    x = np.asarray(pos, np.float64)[:, 0]
+    periodic = physics.boundary[0][0] == "periodic"
+    if periodic:
+        L = float(physics.box[0])
+        x = np.mod(x, L)
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    idx = order
+    if periodic:  # the line with a copy on either side: intervals that wrap stay contiguous
+        xs = np.concatenate([xs - L, xs, xs + L])
+        idx = np.concatenate([order, order, order])
+    wide = reach * (1.0 + 1e-9)
+    lo = np.searchsorted(xs, x - wide, side="left")
+    hi = np.searchsorted(xs, x + wide, side="right")
+    lens = (hi - lo).astype(np.int64)
+    a = np.repeat(np.arange(n, dtype=np.int32), lens)
+    start = np.repeat(lo - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
+    b = idx[start + np.arange(a.size)].astype(np.int32)
+    keep = a != b
+    a, b = a[keep], b[keep]
+    d2 = np.sum(_host_displacement(physics, pos, a, b) ** 2, axis=1)
+    inside = d2 < np.maximum(reach[a], reach[b]) ** 2
+    a, b = a[inside], b[inside]
+    return _sorted_unique(np.concatenate([a, b]), np.concatenate([b, a]), n)
 
 
 def _host_displacement(physics: Physics, pos: np.ndarray, a: np.ndarray,
@@ -983,7 +1092,11 @@ def allocate(physics: Physics, position: Array, h: Array,
     onset = keep and full and not previous.large and settings.blast
     mult = settings.capacity_multiplier
     grid, large = None, 0
-    if settings.method != "brute" and not (keep and previous.grid is None):
+    line = dim == 1 and settings.method in ("auto", "window")
+    if settings.method == "window" and dim != 1:
+        raise ValueError(f"the window search is for 1-D lines, got dim = {dim}: use "
+                         f"method 'auto', 'cell' or 'brute'")
+    if settings.method != "brute" and not line and not (keep and previous.grid is None):
         cost, g, _ = _choose_grid(physics, states[-1][0], reaches[-1], settings)
         cell = None if g is None else g.cell
         if keep:  # keep the cells unless fresh ones test far fewer candidates
@@ -1025,6 +1138,18 @@ def allocate(physics: Physics, position: Array, h: Array,
     # compile for each new size. The compiled build (in every step) agrees pair for pair.
     pairs = [_host_pairs(physics, p, r) for (p, _), r in zip(states, reaches, strict=True)]
     need = np.maximum.reduce([np.bincount(a, minlength=n) for a, _ in pairs])
+    if line:
+        # The window: the farthest listed pair in x order, with the buffers' headroom (a
+        # shock that compresses the line brings more particles within a reach).
+        w_need = max(_window_need(physics, p, a, b)
+                     for (p, _), (a, b) in zip(states, pairs, strict=True)) * mult + 1
+        w = settle(w_need, previous.window, CELLS_FULL, 2.0) if keep else round_capacity(
+            w_need, 2)
+        if 2 * w + 3 <= n:
+            search = replace(search, window=int(w))
+        elif settings.method == "window":
+            raise ValueError(f"the window search needs more than 2 * window + 2 particles: "
+                             f"{n} particles, window {w}; use method 'brute'")
     K, M, K2 = _layout(need, mult)
     if keep:
         # K keeps its size unless the typical row changed; long rows go to the extra

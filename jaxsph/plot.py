@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +13,29 @@ LABELS = {"x": ("x", "velocity"), "r": ("r", "radial velocity"),
           "phi": ("r", "azimuthal velocity")}
 
 
+_PRELOAD: threading.Thread | None = None
+
+
+def _load() -> None:
+    from matplotlib.backends import backend_agg  # noqa: F401
+    from matplotlib.figure import Figure  # noqa: F401
+
+
+def preload() -> None:
+    """Import matplotlib's figure and Agg in a background thread (about 0.4 s), so that it
+    overlaps a run that will plot at its end: the run's compiled steps release the GIL.
+    :func:`new_figure` waits for it, so nothing imports it twice at once."""
+    global _PRELOAD
+    if _PRELOAD is None:
+        _PRELOAD = threading.Thread(target=_load, name="jaxsph-matplotlib", daemon=True)
+        _PRELOAD.start()
+
+
 def new_figure(**kw):
     """A matplotlib figure drawn by Agg, without pyplot (whose import, about 0.6 s, and
     global figure registry a headless run does not need)."""
+    if _PRELOAD is not None:
+        _PRELOAD.join()
     from matplotlib.figure import Figure
 
     return Figure(**kw)

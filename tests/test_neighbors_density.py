@@ -41,6 +41,8 @@ CASES = [  # dim, method, boundary, h spread (max/min)
     (2, "cell", "periodic", 1.0), (2, "cell", "periodic", 6.0), (2, "cell", "open", 4.0),
     (2, "cell", (("wall", "wall"), "periodic"), 3.0), (3, "cell", "periodic", 1.0),
     (3, "cell", "periodic", 3.0), (2, "cell", "periodic", -6.0), (1, "cell", "periodic", -12.0),
+    (1, "window", "periodic", 1.0), (1, "window", "periodic", 4.0), (1, "window", "open", -12.0),
+    (1, "window", (("wall", "wall"),), 3.0),
 ]  # a negative spread: the large h spread over [1, |spread|] (several levels of large rows)
 
 
@@ -63,7 +65,8 @@ def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
     periodic = [b[0] == "periodic" for b in physics.boundary]
     search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h),
                             NeighborSettings(method=method))
-    assert (search.grid is None) == (method == "brute")
+    assert (search.grid is None) == (method in ("brute", "window"))
+    assert (search.window > 0) == (method == "window")
     if method == "cell" and spread >= 3.0 and dim > 1:
         assert search.large_capacity > 0  # the large-reach path is exercised
     if spread < 0 and dim > 1:
@@ -86,7 +89,9 @@ def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
         h2 = h * rng.uniform(0.95, 1.0, n)
         nb2 = update(jnp.asarray(moved), jnp.asarray(h2), nbrs)
         if int(nb2.overflow):
-            search2, nb2 = search.allocate(jnp.asarray(moved), jnp.asarray(h2))
+            _, nb2 = allocate(physics, jnp.asarray(moved), jnp.asarray(h2),
+                              NeighborSettings(method=method), previous=search,
+                              grow=int(nb2.overflow))
         needed = _brute_pairs(moved, 2.0 * np.maximum(h2[:, None], h2[None, :]), box,
                               periodic)
         assert needed <= _list_pairs(nb2)
@@ -130,6 +135,43 @@ def test_overflow_is_flagged():
     assert search.grid is not None
     packed = np.mod(0.5 + 0.1 * (pos - 0.5), 1.0)  # squeeze everything into a small patch
     assert bool(search.build(jnp.asarray(packed), h, nbrs).did_buffer_overflow)
+
+
+def test_a_1d_line_is_searched_in_a_window_of_its_x_order():
+    """1-D "auto" lists each particle's neighbours from the particles next to it in x
+    order. A window too short for the state, a crowded line or one particle whose reach
+    spans more than the window, is flagged (CELLS_FULL), and the re-allocation that
+    follows at least doubles it and lists every pair again."""
+    from jaxsph.neighbors import CELLS_FULL
+
+    rng = np.random.default_rng(5)
+    n, L = 400, 4.0
+    physics = Physics(dim=1, box=(L,))
+    pos = np.sort(rng.uniform(0, L, n))[:, None]
+    h = np.full(n, 0.012)
+    search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h))
+    assert search.grid is None and 0 < search.window < n // 2
+    build = jax.jit(lambda p, q, nb, s=search: s.build(p, q, nb))
+    assert int(build(jnp.asarray(pos), jnp.asarray(h), nbrs).overflow) == 0
+    crowded = pos.copy()
+    span = crowded[199] - crowded[0]
+    crowded[:200] = 1.0 + 0.2 * (crowded[:200] - crowded[0]) / span  # 200 particles in 0.2
+    wide = h.copy()
+    wide[300] = 0.012 * 1.5 * search.window  # one reach over about 4 windows of neighbours
+    for p, q in ((crowded, h), (pos, wide)):
+        bits = int(build(jnp.asarray(p), jnp.asarray(q), nbrs).overflow)
+        assert bits & CELLS_FULL
+        grown, nb2 = allocate(physics, jnp.asarray(p), jnp.asarray(q), previous=search,
+                              grow=bits)
+        assert grown.window >= 2 * search.window
+        rebuilt = jax.jit(grown.build)(jnp.asarray(p), jnp.asarray(q), nb2)
+        assert int(rebuilt.overflow) == 0
+        R = REACH[1] * q
+        expected = _brute_pairs(p, np.maximum(R[:, None], R[None, :]), (L,), [True])
+        assert _list_pairs(rebuilt) == expected == _list_pairs(nb2)
+    with pytest.raises(ValueError, match="window search is for 1-D"):
+        allocate(Physics(dim=2, box=(1.0, 1.0)), jnp.asarray(rng.uniform(0, 1, (50, 2))),
+                 jnp.full(50, 0.05), NeighborSettings(method="window"))
 
 
 def test_large_levels_follow_their_members_not_their_capacity():

@@ -8,6 +8,7 @@ solution where one is known.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -222,19 +223,28 @@ def lattice_density_factor(physics: Physics) -> float:
     scenes divide their masses by this factor so that the SPH density of the undisturbed
     lattice equals the requested density exactly. Computed by direct summation.
     """
+    return _lattice_density_factor(physics.kernel_obj, physics.dim, float(physics.eta_h),
+                                   bool(physics.adaptive_h))
+
+
+@functools.lru_cache(maxsize=64)
+def _lattice_density_factor(kernel, dim: int, eta_h: float, adaptive_h: bool) -> float:
+    import jax
     import jax.numpy as jnp
 
-    kernel, dim = physics.kernel_obj, physics.dim
-    reach = int(np.ceil(kernel.support * physics.eta_h * 1.5)) + 1
+    reach = int(np.ceil(kernel.support * eta_h * 1.5)) + 1
     axis = np.arange(-reach, reach + 1, dtype=np.float64)
     grid = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
-    r = np.sqrt(np.sum(grid**2, axis=1))
-    h = physics.eta_h
+    r = jnp.asarray(np.sqrt(np.sum(grid**2, axis=1)))
+    # One compiled sum for every iteration (op by op, each iteration's operations compiled
+    # programs of their own: 0.3 s of a Sod run's set-up).
+    values = jax.jit(lambda h: kernel.w(r, h, dim))
+    h = eta_h
     rho = 1.0
-    for _ in range(200 if physics.adaptive_h else 1):
-        rho = float(np.sum(np.asarray(kernel.w(jnp.asarray(r), h, dim))))
-        h_new = physics.eta_h * rho ** (-1.0 / dim)
-        if not physics.adaptive_h or abs(h_new - h) < 1e-15 * h:
+    for _ in range(200 if adaptive_h else 1):
+        rho = float(np.sum(np.asarray(values(jnp.asarray(h, jnp.float64)))))
+        h_new = eta_h * rho ** (-1.0 / dim)
+        if not adaptive_h or abs(h_new - h) < 1e-15 * h:
             break
         h = h_new
     return rho
