@@ -60,18 +60,20 @@ def timed(fn, *args, repeats: int) -> float:
 
 
 def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=None,
-                   place=None):
-    """A production chunk of ``steps`` steps (no observation), compiled at ``particles``:
-    ``(compiled, state, nbrs, t_end, dt_min, compile_s)``; ``compiled(state, nbrs, params,
-    t_end, dt_min)`` runs it. Prepares (allocates the list) unless ``search, nbrs`` given;
-    ``place`` (:func:`jaxsph.shard.placer`) puts the particles, list and state on a mesh."""
+                   place=None, dispatch=None):
+    """A production chunk of ``steps`` steps (no observation), compiled at ``particles``
+    as the driver runs it (:func:`jaxsph.integrate.compile_chunk`; ``dispatch`` as there):
+    ``(compiled, state, nbrs, t_end, dt_min, compile_s)``;
+    ``compiled(state, nbrs, params, t_end, dt_min)`` runs it. Prepares (allocates the list)
+    unless ``search, nbrs`` given; ``place`` (:func:`jaxsph.shard.placer`) puts the
+    particles, list and state on a mesh."""
     import time
 
     import jax
     import jax.numpy as jnp
 
     import jaxsph
-    from jaxsph.integrate import bootstrap, make_chunk
+    from jaxsph.integrate import bootstrap, compile_chunk
 
     if search is None:
         particles, search, nbrs = jaxsph.prepare(particles, params, physics)
@@ -79,16 +81,17 @@ def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=Non
     particles, nbrs = place(particles), place(nbrs)
     state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
         particles, nbrs, params, physics=physics, search=search))
-    chunk = jax.jit(make_chunk(physics, search, steps, with_observe=False))
     t_end = jnp.asarray(1e9, physics.dtype)
     dt_min = jnp.asarray(0.0, physics.dtype)
     t0 = time.perf_counter()
-    compiled = chunk.lower(state, nbrs, params, t_end, dt_min).compile()
+    compiled = compile_chunk(physics, search, steps, state, nbrs, params, t_end, dt_min,
+                             with_observe=False, dispatch=dispatch)
     return compiled, state, nbrs, t_end, dt_min, time.perf_counter() - t0
 
 
 def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int,
-                steps: int = 0, physics=None, search=None, builds: list | None = None):
+                steps: int = 0, physics=None, search=None, builds: list | None = None,
+                dispatch=None):
     """Run a :func:`compiled_chunk` ``repeats`` times from ``state``: ``(wall seconds of each
     run, final state, final list, re-allocations)``. A run that overflows the neighbour
     list is re-run, untimed for the new compilation, on a list re-allocated as the driver
@@ -98,7 +101,7 @@ def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int,
 
     import jax
 
-    from jaxsph.integrate import NEIGHBOR_OVERFLOW, make_chunk
+    from jaxsph.integrate import NEIGHBOR_OVERFLOW, compile_chunk
     from jaxsph.neighbors import allocate
 
     times, s, nb, grown = [], state, nbrs, 0
@@ -113,8 +116,8 @@ def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int,
             search, nb = allocate(physics, p.position, p.smoothing_length, search.settings,
                                   previous=search, grow=detail)
             s = out[0]
-            compiled = jax.jit(make_chunk(physics, search, steps, with_observe=False)).lower(
-                s, nb, params, t_end, dt_min).compile()
+            compiled = compile_chunk(physics, search, steps, s, nb, params, t_end, dt_min,
+                                     with_observe=False, dispatch=dispatch)
             grown += 1
             continue
         if status != 0:

@@ -6,10 +6,13 @@ over the neighbours per step) and for fixed h (one density pass). The lattice ca
 random velocities (5 % of the sound speed) so that the neighbour list is rebuilt now and
 then, as in a real flow. Reports medians over repeats, and each row's speed-up over the
 same case with the passes over all rows at once (``row_chunk=0``, the layout before row
-chunks), measured in the same run. Usage::
+chunks), measured in the same run. The chunk runs as the driver runs it
+(:func:`jaxsph.integrate.compile_chunk`: at these sizes one compiled step dispatched from the
+host per step); ``--loop`` also times each case as one compiled loop (``lax.scan``, the form
+before), and ``x loop`` is the loop's time over this row's. Usage::
 
     python benchmarks/bench_box3d.py [--n 32 64] [--steps 10] [--repeats 5]
-        [--chunks 0 1024]
+        [--chunks 0 1024] [--loop]
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from jaxsph.neighbors import list_stats
 
 
 def measure(n: int, steps: int, repeats: int, precision: str, label: str, row_chunk,
-            **physics_kw):
+            dispatch=None, **physics_kw):
     scene = jaxsph.make_scene("uniform", dim=3, n=n, velocity_noise=0.05, **physics_kw)
     physics = scene.physics.replace(precision=precision)
     if row_chunk is not None:  # None: the default
@@ -31,15 +34,16 @@ def measure(n: int, steps: int, repeats: int, precision: str, label: str, row_ch
     row_chunk = physics.row_chunk
     params = scene.params.astype(physics.dtype)
     p, search, nbrs = jaxsph.prepare(scene.particles, params, physics)
-    compiled, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(p, params, physics, steps,
-                                                                     search, nbrs)
+    compiled, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(
+        p, params, physics, steps, search, nbrs, dispatch=dispatch)
     times, s, nb, grown = time_chunks(compiled, state, nbrs, params, t_end, dt_min,
-                                      repeats, steps, physics, search)
+                                      repeats, steps, physics, search, dispatch=dispatch)
     per_step = median(times) / steps
     count = p.n
     info = list_stats(search, nbrs, p.smoothing_length)
     k = info["real_mean"]
-    return {"case": label, "precision": precision, "row_chunk": row_chunk, "particles": count,
+    return {"case": label, "precision": precision, "row_chunk": row_chunk,
+            "chunk_form": "loop" if dispatch is False else "driver", "particles": count,
             "neighbours": k, "slots": info["slots"], "s_per_step": per_step,
             "steps_per_s": 1.0 / per_step, "particle_steps_per_s": count / per_step,
             "pairs_per_s": count * k / per_step, "compile_s": compile_s,
@@ -54,6 +58,9 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, nargs="+", default=[0, 1024],
                     help="row_chunk values to compare (0: all rows at once)")
     ap.add_argument("--fixed-h", action="store_true", help="also the fixed-h case")
+    ap.add_argument("--loop", action="store_true",
+                    help="also each case as one compiled loop of steps (lax.scan), against "
+                         "the driver's form (steps dispatched from the host at this size)")
     args = ap.parse_args()
     rows = []
     cases = [("gradh, adaptive h", {})]
@@ -64,21 +71,28 @@ def main() -> None:
             for precision in ("f64", "f32"):
                 base = None
                 for chunk in args.chunks:
-                    row = measure(n, args.steps, args.repeats, precision, label, chunk, **kw)
-                    base = base or row["s_per_step"]
-                    row["speedup"] = base / row["s_per_step"]
-                    rows.append(row)
-                    print(f"done: {n}^3 {label} {precision} row_chunk={chunk}: "
-                          f"{row['s_per_step']:.3f} s/step", flush=True)
+                    loop = None
+                    for dispatch in ([False] if args.loop else []) + [None]:
+                        row = measure(n, args.steps, args.repeats, precision, label, chunk,
+                                      dispatch, **kw)
+                        base = base or row["s_per_step"]
+                        row["speedup"] = base / row["s_per_step"]
+                        loop = loop or row["s_per_step"]
+                        row["x_loop"] = loop / row["s_per_step"]
+                        rows.append(row)
+                        print(f"done: {n}^3 {label} {precision} row_chunk={chunk} "
+                              f"{row['chunk_form']}: {row['s_per_step']:.3f} s/step", flush=True)
                     write_json("box3d", {"machine": machine(), "n_side": args.n,
                                          "steps": args.steps, "repeats": args.repeats,
                                          "rows": rows})
     cols = [("case", "case", ""), ("precision", "prec", ""), ("row_chunk", "chunk", "d"),
+            ("chunk_form", "form", ""),
             ("particles", "N", "d"),
             ("neighbours", "nbrs in 2h", ".1f"), ("slots", "list slots", ".1f"),
             ("s_per_step", "s/step", ".3f"), ("steps_per_s", "steps/s", ".2f"),
             ("particle_steps_per_s", "particle-steps/s", ".3e"),
-            ("pairs_per_s", "pairs/s", ".3e"), ("speedup", "x chunk 0", ".2f"),
+            ("pairs_per_s", "pairs/s", ".3e"), ("speedup", "x first row", ".2f"),
+            ("x_loop", "x loop", ".2f"),
             ("compile_s", "compile s", ".1f")]
     print(table(rows, cols))
     print("(the peers on the same box: python benchmarks/peers/box3d.py)")

@@ -47,7 +47,8 @@ def child(n: int, mesh_size: int, steps: int, repeats: int, reference: str,
     p = order_by_cell(scene.particles, physics)
     p, search, nbrs = jaxsph.prepare(p, params, physics)
     fn, state, nbrs, t_end, dt_min, compile_s = compiled_chunk(
-        p, params, physics, steps, search, nbrs, place=placer(mesh, p.n))
+        p, params, physics, steps, search, nbrs, place=placer(mesh, p.n),
+        dispatch=False)  # one compiled loop on every mesh, as the driver runs a sharded run
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

@@ -48,7 +48,7 @@ from .integrate import (
     WALL_CROSSED,
     SimState,
     bootstrap,
-    make_chunk,
+    compile_chunk,
     observe,
 )
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate, list_stats
@@ -401,10 +401,12 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     def get_chunk(physics, search, nbrs):
         key = (physics, search)
         if key not in compiled:
-            fn = jax.jit(make_chunk(physics, search, chunk_steps, fixed_dt))
             t0 = _time.perf_counter()
-            compiled[key] = fn.lower(place(state), place(nbrs), params, t_end_arr,
-                                     dt_min_arr).compile()
+            # Over a mesh one compiled loop (each host call would gather the sharded carry's
+            # placement anew); on one device, large lists dispatch step by step.
+            compiled[key] = compile_chunk(physics, search, chunk_steps, place(state),
+                                          place(nbrs), params, t_end_arr, dt_min_arr,
+                                          fixed_dt, dispatch=False if mesh is not None else None)
             stats.compile_s += _time.perf_counter() - t0
             stats.compiled_chunks += 1
         return compiled[key]

@@ -410,43 +410,115 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
     :func:`observe`, and the program holds one copy of the list build instead of two (the
     build is the largest part of its compile time).
     """
-    step = make_step(physics, search, fixed_dt)
+    body = make_chunk_body(physics, search, fixed_dt)
 
     def chunk(state, nbrs, params, t_end, dt_min):
-        def body(carry, observing):
-            s, nb, status, bad_step, bad_particle, detail, seen = carry
-            s = snap_time(s, t_end, fixed_dt)
-            active = (s.time < t_end) & (status == 0) & ~observing
-            s_new, nb_new = jax.lax.cond(
-                active | observing,
-                lambda: step(s, nb, params, t_end, jnp.where(observing, 0.0, 1.0)),
-                lambda: (s, nb))
-            code, particle, bits = status_of(s_new, nb_new, search, physics, dt_min)
-            code = jnp.where(active, code, 0)
-            keep = (code == 0) & ~observing
-            first = (code != 0) & (status == 0)
-            d = s_new.derivs
-            fields = {"density": d.density, "pressure": d.pressure,
-                      "sound_speed": d.sound_speed, "smoothing_length": d.smoothing_length}
-            seen = (_tree_where(observing, fields, seen[0]),
-                    jnp.where(observing, (nb_new.overflow | d.overflow).astype(jnp.int32),
-                              seen[1]))
-            return (_tree_where(keep, s_new, s), _tree_where(keep, nb_new, nb),
-                    status | code, jnp.where(first, s_new.step, bad_step),
-                    jnp.where(first, particle, bad_particle),
-                    jnp.where(first, bits, detail), seen), None
-
-        minus = jnp.asarray(-1, jnp.int32)
-        zero = jnp.zeros((), jnp.int32)
-        h = state.particles.smoothing_length
-        blank = {"density": jnp.zeros_like(h), "pressure": jnp.zeros_like(h),
-                 "sound_speed": jnp.zeros_like(h), "smoothing_length": jnp.zeros_like(h)}
-        init = (state, nbrs, zero, minus, minus, zero, (blank, zero))
         flags = jnp.arange(n_steps + (1 if with_observe else 0)) == n_steps
-        out, _ = jax.lax.scan(body, init, flags)
+        out, _ = jax.lax.scan(lambda c, f: (body(c, f, params, t_end, dt_min), None),
+                              chunk_start(state, nbrs), flags)
         return out[:6] + ((out[6] if with_observe else None),)
 
     return chunk
+
+
+def make_chunk_body(physics: Physics, search: NeighborSearch,
+                    fixed_dt: float | None = None) -> Callable:
+    """``body(carry, observing, params, t_end, dt_min) -> carry``: one checked step of
+    :func:`make_chunk` (``observing``: the step of length zero at its end), from the carry
+    of :func:`chunk_start`."""
+    step = make_step(physics, search, fixed_dt)
+
+    def body(carry, observing, params, t_end, dt_min):
+        s, nb, status, bad_step, bad_particle, detail, seen = carry
+        s = snap_time(s, t_end, fixed_dt)
+        active = (s.time < t_end) & (status == 0) & ~observing
+        s_new, nb_new = jax.lax.cond(
+            active | observing,
+            lambda: step(s, nb, params, t_end, jnp.where(observing, 0.0, 1.0)),
+            lambda: (s, nb))
+        code, particle, bits = status_of(s_new, nb_new, search, physics, dt_min)
+        code = jnp.where(active, code, 0)
+        keep = (code == 0) & ~observing
+        first = (code != 0) & (status == 0)
+        d = s_new.derivs
+        fields = {"density": d.density, "pressure": d.pressure,
+                  "sound_speed": d.sound_speed, "smoothing_length": d.smoothing_length}
+        seen = (_tree_where(observing, fields, seen[0]),
+                jnp.where(observing, (nb_new.overflow | d.overflow).astype(jnp.int32),
+                          seen[1]))
+        return (_tree_where(keep, s_new, s), _tree_where(keep, nb_new, nb),
+                status | code, jnp.where(first, s_new.step, bad_step),
+                jnp.where(first, particle, bad_particle),
+                jnp.where(first, bits, detail), seen)
+
+    return body
+
+
+def chunk_start(state: SimState, nbrs: NeighborList) -> tuple:
+    """The carry of :func:`make_chunk_body` at the start of a chunk: nothing flagged yet."""
+    minus = jnp.asarray(-1, jnp.int32)
+    zero = jnp.zeros((), jnp.int32)
+    h = state.particles.smoothing_length
+    blank = {"density": jnp.zeros_like(h), "pressure": jnp.zeros_like(h),
+             "sound_speed": jnp.zeros_like(h), "smoothing_length": jnp.zeros_like(h)}
+    return (state, nbrs, zero, minus, minus, zero, (blank, zero))
+
+
+# The driver dispatches a chunk's steps one compiled step at a time from the host, instead
+# of one compiled loop, where a list holds at least this many slots. XLA's CPU runtime runs
+# a loop's body slower than the same operations outside a loop: the 32^3 box's step took
+# 0.213 s inside ``lax.scan`` or ``fori_loop`` (0.232) against 0.155 s for five steps
+# written out in one program, or called one by one (both threads less busy inside the
+# loop: 0.92 of a thread against 1.17, from the profiler's trace). A call costs tens of
+# microseconds of dispatch, which a 1-D step of 0.5 ms would feel; the calls are
+# asynchronous, so the host waits only at the chunk's end.
+DISPATCH_SLOTS = 1 << 20
+
+
+def dispatch_steps(search: NeighborSearch, n: int) -> bool:
+    """Whether the driver runs a chunk as host-dispatched steps (:func:`make_dispatched_chunk`):
+    lists of at least :data:`DISPATCH_SLOTS` slots."""
+    return n * search.capacity + search.extra_rows * search.extra_capacity >= DISPATCH_SLOTS
+
+
+def make_dispatched_chunk(compiled_body: Callable, n_steps: int,
+                          with_observe: bool = True) -> Callable:
+    """:func:`make_chunk`'s chunk (the same returns) as ``n_steps`` calls of a compiled
+    :func:`make_chunk_body` from the host (plus the observing step), the carry staying on
+    the device: the calls queue asynchronously and nothing waits until the results are
+    read. ``compiled_body(carry, observing, params, t_end, dt_min)``."""
+    start = jax.jit(chunk_start)
+
+    def chunk(state, nbrs, params, t_end, dt_min):
+        carry = start(state, nbrs)
+        step, observing = jnp.asarray(False), jnp.asarray(True)
+        for _ in range(n_steps):
+            carry = compiled_body(carry, step, params, t_end, dt_min)
+        if with_observe:
+            carry = compiled_body(carry, observing, params, t_end, dt_min)
+        return carry[:6] + ((carry[6] if with_observe else None),)
+
+    return chunk
+
+
+def compile_chunk(physics: Physics, search: NeighborSearch, n_steps: int, state: SimState,
+                  nbrs: NeighborList, params: Params, t_end: Array, dt_min: Array,
+                  fixed_dt: float | None = None, with_observe: bool = True,
+                  dispatch: bool | None = None) -> Callable:
+    """The chunk of :func:`make_chunk` compiled for these arguments' shapes, as the driver
+    runs it: one compiled loop, or with ``dispatch`` (default :func:`dispatch_steps`) one
+    compiled step called ``n_steps`` times from the host (:func:`make_dispatched_chunk`;
+    the same results, bit for bit on the 32^3 box). Call it as ``chunk(state, nbrs,
+    params, t_end, dt_min)``."""
+    if dispatch is None:
+        dispatch = dispatch_steps(search, int(nbrs.idx.shape[0]))
+    if dispatch:
+        body = jax.jit(make_chunk_body(physics, search, fixed_dt)).lower(
+            jax.eval_shape(chunk_start, state, nbrs), jnp.asarray(False), params, t_end,
+            dt_min).compile()
+        return make_dispatched_chunk(body, n_steps, with_observe)
+    fn = jax.jit(make_chunk(physics, search, n_steps, fixed_dt, with_observe))
+    return fn.lower(state, nbrs, params, t_end, dt_min).compile()
 
 
 RECOVERABLE = NEIGHBOR_OVERFLOW | H_BEYOND_LIST | H_NOT_CONVERGED

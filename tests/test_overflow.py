@@ -126,3 +126,40 @@ def test_a_full_compacted_block_is_recovered_and_matches_the_list_blocks(monkeyp
     out = jax.jit(make_chunk(physics, short, 5))(state, nb, params, t_end, dt_min)
     assert int(out[2]) & NEIGHBOR_OVERFLOW and int(out[5]) & COMPACT_FULL
     assert int(out[0].step) == int(state.step)  # frozen at the step that raised it
+
+
+def test_steps_dispatched_from_the_host_give_the_loops_results(monkeypatch):
+    """A chunk run as one compiled step called from the host (the driver's form for large
+    lists) returns what the compiled loop returns: the same state, list and flags, the
+    freeze at the first step that overflows its list included; and a driver run in that
+    form, through its re-allocations, ends where the loop's does."""
+    import jax
+
+    import jaxsph.integrate as integrate
+    from jaxsph.integrate import bootstrap, compile_chunk
+
+    p, physics = _converging_flow()
+    params = jaxsph.Params.create()
+    p1, search, nbrs = jaxsph.prepare(p, params, physics,
+                                      jaxsph.NeighborSettings(capacity_multiplier=1.0))
+    state = bootstrap(p1, nbrs, params, physics, search)
+    t_end, dt_min = jnp.asarray(1.0), jnp.asarray(1e-12)
+    outs = [compile_chunk(physics, search, 40, state, nbrs, params, t_end, dt_min,
+                          dispatch=d)(state, nbrs, params, t_end, dt_min)
+            for d in (False, True)]
+    loop, host = outs
+    assert int(loop[2]) & NEIGHBOR_OVERFLOW  # the tight list overflowed within the chunk
+    assert 0 < int(loop[3]) < 40 and int(loop[0].step) == int(loop[3]) - 1
+    for a, b in zip(jax.tree.leaves(loop), jax.tree.leaves(host), strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-13, atol=1e-300)
+    assert not integrate.dispatch_steps(search, p.n)  # this list is small: a loop
+    runs = []
+    for slots in (integrate.DISPATCH_SLOTS, 0):
+        monkeypatch.setattr(integrate, "DISPATCH_SLOTS", slots)
+        runs.append(jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10,
+                                         neighbor=jaxsph.NeighborSettings(
+                                             capacity_multiplier=1.0)))
+    assert runs[1].stats.reallocations == runs[0].stats.reallocations >= 1
+    assert int(runs[1].final.step) == int(runs[0].final.step)
+    assert runs[1].stats.list_builds == runs[0].stats.list_builds
+    _assert_same_final(runs[1], runs[0])
