@@ -332,12 +332,20 @@ def compact_block(position: Array, nbrs: NeighborList,
     return pair_geometry(position, b[:, None], displacement, rows=a), overflow
 
 
+# Row chunks only where the list holds at least this many slots (a pass's [n, K, dim]
+# float64 array: 24 MB), since they bound memory and cost a loop. Below it, a 1-D Sod at
+# n = 2880 (5760 particles, 8 slots a row) ran its passes in two chunks of 4096 rows, 8192
+# padded, each a loop: 5.7 ms a step.
+CHUNK_SLOTS = 1 << 20
+
+
 def make_pairs(position: Array, nbrs: NeighborList,
                search: NeighborSearch) -> tuple[tuple[PairBlock, ...], Array]:
     """``(blocks, overflow bits)``: the real pairs (the compacted block where
     ``search.compact`` is set; otherwise every row's first K neighbours, in row chunks of
-    ``physics.row_chunk`` where there are more particles than that, then the long rows'
-    further ones), then the ghost block of the walls."""
+    ``physics.row_chunk`` where there are more particles than that and the list holds at
+    least :data:`CHUNK_SLOTS`, then the long rows' further ones), then the ghost block of
+    the walls."""
     overflow = jnp.asarray(0, jnp.int32)
     if search.compact:
         blk, overflow = compact_block(position, nbrs, search)
@@ -345,7 +353,8 @@ def make_pairs(position: Array, nbrs: NeighborList,
     else:
         displacement, _ = make_space(search.physics)
         chunk = search.physics.row_chunk
-        if chunk and position.shape[0] > chunk:
+        n, K = nbrs.idx.shape
+        if chunk and n > chunk and n * K >= CHUNK_SLOTS:
             blocks = [RowChunks(position, nbrs.idx, search.physics, chunk)]
         else:
             blocks = [pair_geometry(position, nbrs.idx, displacement)]

@@ -160,7 +160,9 @@ class Physics:
         force_cfl: the force-criterion factor C_f.
         precision: "f64" (reference) or "f32" (speed option); arrays are cast to it.
         row_chunk: the passes over the real pairs run this many particles (rows) at a time
-            where there are more (:class:`jaxsph.pairs.RowChunks`; 0: all rows at once), and
+            where there are more and the list holds at least 2^20 slots
+            (:class:`jaxsph.pairs.RowChunks`, :data:`jaxsph.pairs.CHUNK_SLOTS`; 0: all rows
+            at once), and
             so does the list's build past 2^24 candidates. It bounds the memory a pass holds
             (what lets 10^6 particles run in 3-D), not the sums (the same to round-off).
     """

@@ -20,6 +20,15 @@ from jaxsph.state import Params, Physics
 FIELDS = ("position", "velocity", "internal_energy", "density", "smoothing_length")
 
 
+@pytest.fixture(autouse=True)
+def _chunks_at_any_size(monkeypatch):
+    """These small systems take the chunked path as large lists do (by default only lists
+    of at least ``CHUNK_SLOTS`` slots run in chunks)."""
+    import jaxsph.pairs
+
+    monkeypatch.setattr(jaxsph.pairs, "CHUNK_SLOTS", 0)
+
+
 def _close(a, b, what, rtol=1e-12):
     a, b = np.asarray(a), np.asarray(b)
     scale = max(float(np.max(np.abs(b))), 1e-300)
@@ -67,6 +76,20 @@ def test_the_chunked_path_is_taken_where_there_are_more_rows_than_a_chunk():
     assert not isinstance(make_pairs(x, nbrs, search0)[0][0], RowChunks)
     big = replace(search, physics=physics.replace(row_chunk=300))  # one chunk: no chunks
     assert not isinstance(make_pairs(x, nbrs, big)[0][0], RowChunks)
+
+
+def test_rows_are_chunked_only_for_lists_of_many_slots(monkeypatch):
+    """At the default threshold a short list (300 rows of a few slots) takes all its rows
+    at once, however many chunks of rows it would make; one at the threshold is chunked."""
+    import jaxsph.pairs
+
+    physics = Physics(dim=1, box=(1.0,), row_chunk=100)
+    x = jnp.linspace(0.0, 1.0, 300, endpoint=False)[:, None]
+    search, nbrs = allocate(physics, x, jnp.full(300, 1.2 / 300))
+    monkeypatch.setattr(jaxsph.pairs, "CHUNK_SLOTS", 1 << 20)
+    assert not isinstance(make_pairs(x, nbrs, search)[0][0], RowChunks)
+    monkeypatch.setattr(jaxsph.pairs, "CHUNK_SLOTS", int(np.prod(nbrs.idx.shape)))
+    assert isinstance(make_pairs(x, nbrs, search)[0][0], RowChunks)
 
 
 @pytest.mark.parametrize("options", [
