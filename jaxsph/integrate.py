@@ -469,16 +469,21 @@ def chunk_start(state: SimState, nbrs: NeighborList) -> tuple:
 # a loop's body slower than the same operations outside a loop: the 32^3 box's step took
 # 0.213 s inside ``lax.scan`` or ``fori_loop`` (0.232) against 0.155 s for five steps
 # written out in one program, or called one by one (both threads less busy inside the
-# loop: 0.92 of a thread against 1.17, from the profiler's trace). A call costs tens of
-# microseconds of dispatch, which a 1-D step of 0.5 ms would feel; the calls are
-# asynchronous, so the host waits only at the chunk's end.
+# loop: 0.92 of a thread against 1.17, from the profiler's trace). The calls are
+# asynchronous, so the host waits only at the chunk's end. Smaller and blast-like lists keep
+# the loop, measured (``jaxsph.run``, medians of 2, ms a step, loop against dispatched): Sod
+# 0.68 / 0.94, the 22^3 box (1.2 M slots) 131 / 126, Gresho 96^2 (1.5 M) 446 / 447, Sedov
+# at n = 160 (1.6 M slots, a large-reach set and compacted pairs) 136 / 158-177. Donating
+# the carry to each call was slower still (32^3: 0.31 s a step without, 0.32-0.36 with).
 DISPATCH_SLOTS = 1 << 20
 
 
 def dispatch_steps(search: NeighborSearch, n: int) -> bool:
     """Whether the driver runs a chunk as host-dispatched steps (:func:`make_dispatched_chunk`):
-    lists of at least :data:`DISPATCH_SLOTS` slots."""
-    return n * search.capacity + search.extra_rows * search.extra_capacity >= DISPATCH_SLOTS
+    lists of at least :data:`DISPATCH_SLOTS` slots, with no large-reach set and no
+    compacted pairs (a blast's list keeps the loop, where it measured faster)."""
+    slots = n * search.capacity + search.extra_rows * search.extra_capacity
+    return slots >= DISPATCH_SLOTS and not search.large and not search.compact
 
 
 def make_dispatched_chunk(compiled_body: Callable, n_steps: int,

@@ -158,7 +158,8 @@ def test_steps_dispatched_from_the_host_give_the_loops_results(monkeypatch):
         monkeypatch.setattr(integrate, "DISPATCH_SLOTS", slots)
         runs.append(jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10,
                                          neighbor=jaxsph.NeighborSettings(
-                                             capacity_multiplier=1.0)))
+                                             capacity_multiplier=1.0, compact="off")))
+    assert integrate.dispatch_steps(runs[1].search, p.n)  # the host dispatched its steps
     assert runs[1].stats.reallocations == runs[0].stats.reallocations >= 1
     assert int(runs[1].final.step) == int(runs[0].final.step)
     assert runs[1].stats.list_builds == runs[0].stats.list_builds
