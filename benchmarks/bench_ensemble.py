@@ -19,8 +19,8 @@ with the engine's list settings, sized with room (capacity multiplier 2), and ev
 status checked (nothing re-allocates here: a row whose lists overflowed is marked, not
 hidden). ``driver``: the checked drivers that recover from overflow, a loop of
 :func:`jaxsph.run_particles` against :func:`jaxsph.batch.run_batch`, with the engine's list
-settings and with the ensemble's (:data:`jaxsph.batch.ENSEMBLE_NEIGHBORS`: a cell list and a
-larger skin and h margin; capacity multiplier 2). Reports the median
+settings and with the former 1-D ensemble settings (:data:`jaxsph.batch.ENSEMBLE_NEIGHBORS`:
+a cell list and a larger skin and h margin; capacity multiplier 2). Reports the median
 per-member wall time of ``--repeats`` runs and the ratios to the loop at the same settings
 and at the engine's defaults. Usage::
 

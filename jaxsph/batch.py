@@ -42,18 +42,19 @@ from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate
 from .state import Params, Particles, Physics
 
 ENSEMBLE_NEIGHBORS = NeighborSettings(cutoff_margin=1.3, skin=0.3, method="cell")
-"""The list settings of a 1-D batch unless told otherwise: more room for h to grow and
-particles to move than a single run's, and a cell list even where a single run would test
-every pair (a box too small for cells falls back to that). Measured with
-``benchmarks/bench_ensemble.py`` (Sod, 810 particles, 64 members): 46 list builds in 200
-steps instead of 99, 231 ms per member instead of 594. In 2-D the larger reach cost more
-than the builds it saved (Kelvin-Helmholtz, 4096 particles: 3669 against 3025 ms per
-member), so batches of 2-D and 3-D members keep the engine's settings."""
+"""The list settings 1-D batches used before the 1-D window search: more room for h to grow
+and particles to move than a single run's, and a cell list even where a single run tested
+every pair. Against the engine's O(n^2) test it won (``benchmarks/bench_ensemble.py``, Sod,
+810 particles, 64 members: 46 list builds in 200 steps instead of 99, 231 ms per member
+instead of 594); against the window it loses (the same benchmark, ``--levels driver``:
+216 ms per member against 149, with 46 builds against 54), so batches now take the
+engine's settings in every dimension. Kept for that comparison."""
 
 
 def ensemble_neighbors(dim: int) -> NeighborSettings:
-    """The default list settings of a batch of ``dim``-dimensional members."""
-    return ENSEMBLE_NEIGHBORS if dim == 1 else NeighborSettings()
+    """The default list settings of a batch of ``dim``-dimensional members: the engine's
+    (:class:`~jaxsph.neighbors.NeighborSettings`; in 1-D its window search)."""
+    return NeighborSettings()
 
 
 def stack(trees: Sequence):
