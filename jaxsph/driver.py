@@ -1,10 +1,11 @@
 """The host driver: compiled chunks of steps, checked after each, with recovery.
 
-:func:`run` runs chunks of ``chunk_steps`` leapfrog steps (:func:`jaxsph.integrate.make_chunk`)
-and after each one reads the status bits the chunk raised. What happens for each bit is one
-table, :data:`RECOVERY` (recoverable: change something and run the same chunk again from its
-start) and :data:`FATAL` (stop with a :class:`SimulationError` that names the step, the
-particle and the cause, and carries the last good state and every frame saved so far):
+:func:`run` runs chunks of ``chunk_steps`` leapfrog steps (:func:`jaxsph.integrate.make_chunk`,
+compiled by :func:`jaxsph.integrate.compile_chunk`) and after each one reads the status bits
+the chunk raised. What happens for each bit is one table, :data:`RECOVERY` (recoverable:
+change something and run the same chunk again from its start) and :data:`FATAL` (stop with
+a :class:`SimulationError` that names the step, the particle and the cause, and carries the
+last good state and every frame saved so far):
 
 =================  =========================================================================
 bit                remedy

@@ -13,7 +13,9 @@
   it does no host checks (see :func:`simulation_status`).
 - :func:`make_chunk`: the compiled unit of the host driver (:mod:`jaxsph.driver`): up to k
   steps that freeze at the first step raising a status bit, so its output is always the
-  last good state.
+  last good state. :func:`compile_chunk` compiles it as the driver runs it: one loop, or
+  for large smooth lists one step (:func:`make_chunk_body`) called k times from the host
+  (:func:`make_dispatched_chunk`), which XLA's CPU runtime runs faster.
 
 The run ends exactly at ``t_end``: the last step is shortened to land on it.
 """
