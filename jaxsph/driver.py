@@ -171,7 +171,8 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     keeps the first one's sizes where they suffice (``allocate(previous=...)``), so that
     solve reuses the program compiled for the first (a new size would trace and compile
     it again: about 0.3 s warm, 0.9 s cold for Sod); the run's own list is then allocated
-    afresh at the converged h, sized as if h had been right from the start.
+    afresh at the converged h, sized as if h had been right from the start (unless a
+    buffer filled during the solves: the sizes grown for it are kept).
     """
     validate_particles(particles, physics)
     validate_params(params)
@@ -180,13 +181,14 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     search, nbrs = allocate(physics, particles.position, particles.smoothing_length, settings)
     if not physics.adaptive_h:
         return particles, search, nbrs
-    fresh = True  # the list was sized for its own h (not kept from an earlier one)
+    kept = False  # the list keeps sizes from an earlier h (re-allocate it for the run)
+    grown = False  # a buffer filled and was grown: keep what that taught
     for _ in range(20):
         h, res, bits = _converge_h(particles, nbrs, physics, search)
         if int(bits):  # a pair block was full: its pairs were cut short, so h is not valid
             search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
                                     settings, previous=search, grow=int(bits))
-            fresh = False
+            grown = True
             continue
         if not np.isfinite(float(res)):
             raise ValueError("the initial smoothing-length solve gave a non-finite value; "
@@ -195,11 +197,11 @@ def prepare(particles: Particles, params: Params, physics: Physics,
                               particles.internal_energy, particles.mass, h, particles.alpha)
         ratio = np.asarray(h / nbrs.h)
         if (ratio.max() <= settings.cutoff_margin and float(res) <= physics.h_tolerance):
-            if ratio.min() < 0.9 or not fresh:
+            if ratio.min() < 0.9 or (kept and not grown):
                 search, nbrs = allocate(physics, particles.position, h, settings)
             return particles, search, nbrs
         search, nbrs = allocate(physics, particles.position, h, settings, previous=search)
-        fresh = False
+        kept = True
     raise ValueError(f"the initial smoothing-length solve did not reach h_tol = "
                      f"{physics.h_tolerance:g} within 20 list rebuilds (residual "
                      f"{float(res):.3g})")
