@@ -58,41 +58,57 @@ def _own_sums(blocks: Blocks, mass: Array, h: Array, kernel: Kernel, dim: int):
                                    mass * kernel.dw_dh(zero, h, dim)))
 
 
-def _newton_solve(sums, mass: Array, h0: Array, physics: Physics,
+def _newton_solve(sums, consts, mass: Array, h0: Array, physics: Physics,
                   iterations: int) -> tuple[Array, Array, Array, Array]:
-    """The solve of :func:`solve_smoothing_length` for the rows that ``sums(h) -> (rho,
-    drho_dh)`` sums over (``mass`` and ``h0`` are those rows'); returns ``(h, rho, drho_dh,
-    relative residual)``, each per row."""
+    """The solve of :func:`solve_smoothing_length` for the rows that ``sums(h, consts) ->
+    (rho, drho_dh)`` sums over; ``consts`` is the pytree of arrays the sums read (the pair
+    geometry and masses: what the solved h depends on), ``mass`` and ``h0`` are the rows'.
+    Returns ``(h, rho, drho_dh, relative residual)``, each per row.
+
+    With :data:`IMPLICIT` the solve is a ``jax.custom_jvp`` whose rule is the implicit
+    function's: ``dh = -(dg/dh)^-1 (dg/dconsts . dconsts + dg/dm . dm)`` at the solved h,
+    ``dg/dh`` diagonal (own-h sums), no dependence on ``h0``. It is what
+    ``jax.lax.custom_root`` computes, but ``custom_root`` traces the residual's
+    linearisation whenever it is called, differentiated or not: tracing the initial h solve
+    of Sod took 0.16-0.23 s with it and 0.07-0.09 s without. A ``custom_jvp`` rule is
+    traced only where something differentiates it."""
     dim, eta = physics.dim, physics.eta_h
 
-    def target(h):
-        return mass * (eta / h) ** dim
+    def target(h, m):
+        return m * (eta / h) ** dim
 
-    def newton(h, _):
-        rho, drho_dh = sums(h)
-        g = rho - target(h)
-        dg = drho_dh + dim * target(h) / h
-        step = jnp.where(dg > 0, g / jnp.where(dg > 0, dg, 1.0), 0.0)
-        h_new = jnp.clip(h - step, 0.5 * h, 2.0 * h)
-        return h_new, None
+    def residual(h, c, m):
+        return sums(h, c)[0] - target(h, m)
 
-    def residual_of(h):
-        return sums(h)[0] - target(h)
+    def iterate(start, c, m):
+        def newton(h, _):
+            rho, drho_dh = sums(h, c)
+            g = rho - target(h, m)
+            dg = drho_dh + dim * target(h, m) / h
+            step = jnp.where(dg > 0, g / jnp.where(dg > 0, dg, 1.0), 0.0)
+            return jnp.clip(h - step, 0.5 * h, 2.0 * h), None
 
-    def solve(_, start):
         return jax.lax.scan(newton, start, None, length=iterations)[0]
 
-    def tangent_solve(linear, rhs):
-        # d(residual_a)/d(h_b) is diagonal (own-h sums): its diagonal is linear(ones).
-        diag = linear(jnp.ones_like(rhs))
-        return jnp.where(diag > 0, rhs / jnp.where(diag > 0, diag, 1.0), 0.0)
-
     if IMPLICIT:
-        h = jax.lax.custom_root(residual_of, h0, solve, tangent_solve)
+        solve = jax.custom_jvp(iterate)
+
+        @solve.defjvp
+        def _implicit(primals, tangents):
+            start, c, m = primals
+            _, dc, dm = tangents
+            h = iterate(start, c, m)
+            # d(residual_a)/d(h_b) is diagonal (own-h sums): its diagonal is one JVP of ones.
+            diag = jax.jvp(lambda x: residual(x, c, m), (h,), (jnp.ones_like(h),))[1]
+            dg = jax.jvp(lambda c_, m_: residual(h, c_, m_), (c, m), (dc, dm))[1]
+            ok = diag > 0
+            return h, jnp.where(ok, -dg / jnp.where(ok, diag, 1.0), 0.0)
+
+        h = solve(h0, consts, mass)
     else:
-        h, _ = jax.lax.scan(newton, h0, None, length=iterations)
-    rho, drho_dh = sums(h)
-    return h, rho, drho_dh, jnp.abs(rho - target(h)) / rho
+        h = iterate(h0, consts, mass)
+    rho, drho_dh = sums(h, consts)
+    return h, rho, drho_dh, jnp.abs(rho - target(h, mass)) / rho
 
 
 def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physics,
@@ -100,9 +116,9 @@ def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physi
     """Newton solve of ``rho_sum(h_a) = m_a (eta_h / h_a)^d`` per particle.
 
     Starts from ``h0 [n]`` (the last h) and takes a fixed number of Newton steps, each
-    limited to a factor of 2. Its derivative is the implicit function's
-    (``jax.lax.custom_root``): ``dh = -(dg/dh)^-1 dg`` at the solved h, with ``g = rho_sum(h)
-    - m (eta/h)^d``, whose Jacobian in h is diagonal (own-h sums), so the adjoint is one
+    limited to a factor of 2. Its derivative is the implicit function's (a
+    ``jax.custom_jvp``, see :func:`_newton_solve`): ``dh = -(dg/dh)^-1 dg`` at the solved h,
+    with ``g = rho_sum(h) - m (eta/h)^d``, whose Jacobian in h is diagonal (own-h sums), so the adjoint is one
     division instead of the reverse pass through every Newton step. The two agree to the
     solve's residual; with :data:`IMPLICIT` False the Newton steps are differentiated as
     unrolled (kept for the gradient benchmark).
@@ -118,23 +134,24 @@ def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physi
     kernel, dim = physics.kernel_obj, physics.dim
     iterations = physics.h_iterations if iterations is None else iterations
     if len(pairs) == 1 and isinstance(pairs[0], RowChunks):
+        def sums(h, c):
+            r, mb, m_row = c
+            z = jnp.zeros_like(h)
+            return (m_row * kernel.w(z, h, dim)
+                    + jnp.sum(mb * kernel.w(r, h[:, None], dim), axis=1),
+                    m_row * kernel.dw_dh(z, h, dim)
+                    + jnp.sum(mb * kernel.dw_dh(r, h[:, None], dim), axis=1))
+
         def chunk(blk):
-            mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
             m_row = blk.gather_rows(mass)
-
-            def sums(h):
-                z = jnp.zeros_like(h)
-                return (m_row * kernel.w(z, h, dim)
-                        + jnp.sum(mb * kernel.w(blk.r, h[:, None], dim), axis=1),
-                        m_row * kernel.dw_dh(z, h, dim)
-                        + jnp.sum(mb * kernel.dw_dh(blk.r, h[:, None], dim), axis=1))
-
-            return _newton_solve(sums, m_row, blk.gather_rows(h0), physics, iterations)
+            consts = (blk.r, jnp.where(blk.mask, mass[blk.idx], 0.0), m_row)
+            return _newton_solve(sums, consts, m_row, blk.gather_rows(h0), physics, iterations)
 
         h, rho, drho_dh, rel = pairs[0].map(chunk)
     else:
         h, rho, drho_dh, rel = _newton_solve(
-            lambda h: _own_sums(pairs, mass, h, kernel, dim), mass, h0, physics, iterations)
+            lambda h, c: _own_sums(c[0], c[1], h, kernel, dim), (pairs, mass), mass, h0,
+            physics, iterations)
     return h, rho, drho_dh, jnp.max(rel)
 
 
