@@ -171,6 +171,48 @@ def sum_rows(blocks, fn, totals: tuple) -> tuple:
     return totals
 
 
+def slot_reduce(sums: tuple, maxes: tuple = ()) -> tuple:
+    """Per-row sums of the ``[R, K]`` arrays ``sums`` and maxima of ``maxes`` over the slot
+    axis, all in one variadic reduction (``jax.lax.reduce``).
+
+    One reduction for every per-slot term lets XLA fuse the whole pair computation into
+    it, each slot's shared intermediates (the kernel at both h, the viscosity) computed
+    once; a separate ``jnp.sum`` per output left XLA to write the intermediates they share
+    out to memory and read them back in each. Measured on the 32^3 box (CALCFORCE, jitted,
+    medians of 8 alternating calls): float64 225 -> 158 ms, float32 119 -> 102 ms.
+
+    The derivative is the plain one (a ``jax.custom_jvp`` whose tangents are ``jnp.sum``
+    and ``jnp.max``), since a variadic reduction with its own combiner has no derivative
+    rule of its own. Maxima start from -inf (an empty row gives -inf)."""
+    sums, maxes = tuple(sums), tuple(maxes)
+    return _slot_reduce(sums, maxes)
+
+
+@jax.custom_jvp
+def _slot_reduce(sums: tuple, maxes: tuple) -> tuple:
+    ops = sums + maxes
+    ns = len(sums)
+    init = tuple(jnp.zeros((), x.dtype) for x in sums) + tuple(
+        jnp.full((), -jnp.inf, x.dtype) for x in maxes)
+
+    def combine(x, y):
+        return tuple(x[i] + y[i] if i < ns else jnp.maximum(x[i], y[i])
+                     for i in range(len(ops)))
+
+    return tuple(jax.lax.reduce(ops, init, combine, (1,)))
+
+
+@_slot_reduce.defjvp
+def _slot_reduce_jvp(primals, tangents):
+    sums, maxes = primals
+    d_sums, d_maxes = tangents
+    out = _slot_reduce(sums, maxes)
+    d_out = tuple(jnp.sum(d, axis=1) for d in d_sums) + tuple(
+        jax.jvp(lambda x: jnp.max(x, axis=1), (x,), (dx,))[1]
+        for x, dx in zip(maxes, d_maxes, strict=True))
+    return out, d_out
+
+
 def safe_norm(dr: Array) -> Array:
     """|dr| over the last axis with the double-``where`` guard: zero value and gradient at 0."""
     r2 = jnp.sum(dr * dr, axis=-1)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..kernels import Kernel
-from ..pairs import PairBlock, RowChunks, sum_rows
+from ..pairs import PairBlock, RowChunks, slot_reduce, sum_rows
 from ..state import Physics
 
 Blocks = tuple[PairBlock | RowChunks, ...]
@@ -51,8 +51,7 @@ def _own_sums(blocks: Blocks, mass: Array, h: Array, kernel: Kernel, dim: int):
     def rows(blk):
         mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
         ha = blk.gather_rows(h)[:, None]
-        return (jnp.sum(mb * kernel.w(blk.r, ha, dim), axis=1),
-                jnp.sum(mb * kernel.dw_dh(blk.r, ha, dim), axis=1))
+        return slot_reduce((mb * kernel.w(blk.r, ha, dim), mb * kernel.dw_dh(blk.r, ha, dim)))
 
     return sum_rows(blocks, rows, (mass * kernel.w(zero, h, dim),
                                    mass * kernel.dw_dh(zero, h, dim)))
@@ -118,10 +117,10 @@ def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physi
     Starts from ``h0 [n]`` (the last h) and takes a fixed number of Newton steps, each
     limited to a factor of 2. Its derivative is the implicit function's (a
     ``jax.custom_jvp``, see :func:`_newton_solve`): ``dh = -(dg/dh)^-1 dg`` at the solved h,
-    with ``g = rho_sum(h) - m (eta/h)^d``, whose Jacobian in h is diagonal (own-h sums), so the adjoint is one
-    division instead of the reverse pass through every Newton step. The two agree to the
-    solve's residual; with :data:`IMPLICIT` False the Newton steps are differentiated as
-    unrolled (kept for the gradient benchmark).
+    with ``g = rho_sum(h) - m (eta/h)^d``, whose Jacobian in h is diagonal (own-h sums), so
+    the adjoint is one division instead of the reverse pass through every Newton step. The
+    two agree to the solve's residual; with :data:`IMPLICIT` False the Newton steps are
+    differentiated as unrolled (kept for the gradient benchmark).
 
     The sums are own-h, so each particle's solve needs only its own row of pairs. Where the
     real pairs are the only block and come in row chunks (:class:`~jaxsph.pairs.RowChunks`:
@@ -137,10 +136,9 @@ def solve_smoothing_length(pairs: Blocks, mass: Array, h0: Array, physics: Physi
         def sums(h, c):
             r, mb, m_row = c
             z = jnp.zeros_like(h)
-            return (m_row * kernel.w(z, h, dim)
-                    + jnp.sum(mb * kernel.w(r, h[:, None], dim), axis=1),
-                    m_row * kernel.dw_dh(z, h, dim)
-                    + jnp.sum(mb * kernel.dw_dh(r, h[:, None], dim), axis=1))
+            w, dw_dh = slot_reduce((mb * kernel.w(r, h[:, None], dim),
+                                    mb * kernel.dw_dh(r, h[:, None], dim)))
+            return m_row * kernel.w(z, h, dim) + w, m_row * kernel.dw_dh(z, h, dim) + dw_dh
 
         def chunk(blk):
             m_row = blk.gather_rows(mass)

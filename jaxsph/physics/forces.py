@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..neighbors import NeighborList, NeighborSearch
-from ..pairs import PairBlock, make_pairs, per_row, sum_rows
+from ..pairs import PairBlock, make_pairs, per_row, slot_reduce, sum_rows
 from ..state import Params, Physics
 from .density import compute_density
 from .eos import pressure_and_sound_speed
@@ -98,14 +98,15 @@ def velocity_gradient(blocks, velocity: Array, mass: Array, h: Array, rho: Array
         mb = jnp.where(blk.mask, mass[blk.idx], 0.0)
         grad = blk.dr * kernel.dw_dr_over_r(blk.r, blk.gather_rows(h)[:, None], dim)[..., None]
         v_ba = blk.neighbor_velocity(velocity) - blk.gather_rows(velocity)[:, None, :]
-        div_b = jnp.sum(mb * jnp.sum(v_ba * grad, axis=-1), axis=1)
+        div_b = mb * jnp.sum(v_ba * grad, axis=-1)
         if dim == 2:
             cross = (v_ba[..., 0] * grad[..., 1] - v_ba[..., 1] * grad[..., 0])[..., None]
         elif dim == 3:
             cross = jnp.cross(v_ba, grad)
         else:
             cross = jnp.zeros(v_ba.shape[:-1] + (1,), h.dtype)
-        return div_b, jnp.sum(mb[..., None] * cross, axis=1)
+        out = slot_reduce((div_b,) + tuple(mb * cross[..., i] for i in range(cross.shape[-1])))
+        return out[0], jnp.stack(out[1:], axis=-1)
 
     div, curl = sum_rows(blocks, rows, (jnp.zeros_like(h),
                                         jnp.zeros((h.shape[0], 3 if dim == 3 else 1), h.dtype)))
@@ -128,8 +129,10 @@ def velocity_gradient_tensor(blocks, velocity: Array, accel: Array, mass: Array,
         grad = blk.dr * kernel.dw_dr_over_r(blk.r, blk.gather_rows(h)[:, None], dim)[..., None]
         v_ba = blk.neighbor_velocity(velocity) - blk.gather_rows(velocity)[:, None, :]
         a_ba = blk.neighbor_velocity(accel) - blk.gather_rows(accel)[:, None, :]
-        return (jnp.einsum("rk,rki,rkj->rij", mb, v_ba, grad),
-                jnp.sum(mb * jnp.sum(a_ba * grad, axis=-1), axis=1))
+        out = slot_reduce(tuple(mb * v_ba[..., i] * grad[..., k] for i in range(dim)
+                                for k in range(dim))
+                          + (mb * jnp.sum(a_ba * grad, axis=-1),))
+        return jnp.stack(out[:-1], axis=-1).reshape(-1, dim, dim), out[-1]
 
     grad_v, div_a = sum_rows(blocks, rows, (jnp.zeros((h.shape[0], dim, dim), h.dtype),
                                             jnp.zeros_like(h)))
@@ -192,8 +195,12 @@ def iad_matrix(blocks, mass: Array, h: Array, rho: Array,
     def rows(blk):
         vb = jnp.where(blk.mask, vol[blk.idx], 0.0)
         wa = kernel.w(blk.r, blk.gather_rows(h)[:, None], dim)
-        outer = blk.dr[..., :, None] * blk.dr[..., None, :]
-        return (jnp.sum((vb * wa)[..., None, None] * outer, axis=1),)
+        vw = vb * wa
+        upper = [(i, k) for i in range(dim) for k in range(i, dim)]  # the matrix is symmetric
+        out = dict(zip(upper, slot_reduce(tuple(vw * blk.dr[..., i] * blk.dr[..., k]
+                                                for i, k in upper)), strict=True))
+        return (jnp.stack([jnp.stack([out[min(i, k), max(i, k)] for k in range(dim)], -1)
+                           for i in range(dim)], -2),)
 
     (tau,) = sum_rows(blocks, rows, (jnp.zeros((h.shape[0], dim, dim), h.dtype),))
     return _inverse_spd(tau, dim)
@@ -283,7 +290,9 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
     f_bar = 0.5 * (f_a + f_b)
     v_ab = row(velocity)[:, None, :] - v_j
     vr = jnp.sum(v_ab * blk.dr, axis=-1)
-    pressure_force = None
+    pa_row = row(pa)[:, None]
+    # Every per-slot term, then one fused reduction over the slots (pairs.slot_reduce).
+    push = None  # the IAD pressure terms, [R, K, dim]
     if iad is not None:
         c_mat, ok = iad
         c_b = c_mat[j]
@@ -294,16 +303,16 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
                         kernel.w(blk.r, h_row[:, None], dim), f_a)
         g_b = _iad_side(jnp.einsum("rkij,rkj->rki", c_b, blk.dr), ok[j], blk.dr,
                         kernel.w(blk.r, h_j, dim), f_b)
-        pressure_force = -jnp.sum(mb[..., None] * (row(pa)[:, None, None] * g_a
-                                                   + pa_j[..., None] * g_b), axis=1)
+        push = -mb[..., None] * (pa_row[..., None] * g_a + pa_j[..., None] * g_b)
         coef = jnp.zeros_like(blk.r)
-        dedt = row(pa) * jnp.sum(mb * jnp.sum(v_ab * g_a, axis=-1), axis=1)
+        de = pa_row * mb * jnp.sum(v_ab * g_a, axis=-1)
     elif physics.formulation == "gradh":
-        coef = mb * (row(pa)[:, None] * f_a + pa_j * f_b)
-        dedt = row(pa) * jnp.sum(mb * f_a * vr, axis=1)
+        coef = mb * (pa_row * f_a + pa_j * f_b)
+        de = pa_row * mb * f_a * vr
     else:
-        coef = mb * (row(pa)[:, None] + pa_j) * f_bar
-        dedt = row(pa) * jnp.sum(mb * f_bar * vr, axis=1)
+        coef = mb * (pa_row + pa_j) * f_bar
+        de = pa_row * mb * f_bar * vr
+    mu_slot = None
     # Each optional term under its own name scope: a test reads the step's jaxpr for them.
     if physics.viscosity is not None:
         with jax.named_scope("viscosity"):
@@ -319,22 +328,25 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
                 pi = pi * 0.5 * (row(switch)[:, None] + switch[j])
             pi = jnp.where(blk.mask, pi, 0.0)
             coef = coef + mb * pi * f_bar
-            dedt = dedt + 0.5 * jnp.sum(mb * pi * f_bar * vr, axis=1)
+            de = de + 0.5 * mb * pi * f_bar * vr
             in_support = blk.mask & (blk.r < kernel.support
                                      * jnp.maximum(h_row[:, None], h_j))
-            mu_max = jnp.max(jnp.where(in_support, jnp.abs(mu), 0.0), axis=1)
-    else:
-        mu_max = jnp.zeros_like(h_row)
+            mu_slot = jnp.where(in_support, jnp.abs(mu), 0.0)
     if conduct:
         # Price (2008): de_a/dt += sum_b m_b alpha_u v_sig (e_a - e_b) / rhobar F_ab, with
         # grad_a W_ab = rhat F_ab, F_ab = r f_bar <= 0: heat flows from the hotter particle.
         with jax.named_scope("conductivity"):
             vsig = conductivity_signal(vr, blk.r, row(P)[:, None] - P_j, rho_bar, physics)
             flux = mb * vsig * (row(energy)[:, None] - e_j) / rho_bar * f_bar * blk.r
-            dedt = dedt + params.alpha_u * jnp.sum(flux, axis=1)
-    accel = -jnp.sum(coef[..., None] * blk.dr, axis=1)
-    if pressure_force is not None:
-        accel = accel + pressure_force
+    acc = tuple(-coef * blk.dr[..., i] + (0.0 if push is None else push[..., i])
+                for i in range(dim))
+    # The heat flux is a sum of its own: without conduction de/dt is the same to the bit.
+    out = slot_reduce(acc + (de,) + ((flux,) if conduct else ()),
+                      () if mu_slot is None else (mu_slot,))
+    accel, dedt = jnp.stack(out[:dim], axis=-1), out[dim]
+    if conduct:
+        dedt = dedt + params.alpha_u * out[dim + 1]
+    mu_max = out[-1] if mu_slot is not None else jnp.zeros_like(h_row)
     return accel, dedt, mu_max
 
 
