@@ -38,6 +38,13 @@ from .physics.eos import pressure_and_sound_speed
 from .physics.forces import Derivatives, calcforce
 from .state import Params, Particles, Physics
 
+# CALCFORCE as one jitted function that the bootstrap and the step both call: JAX keeps the
+# trace of a jitted function for its argument types, so a run traces CALCFORCE once instead
+# of once for the bootstrap and again inside the chunk (XLA inlines the call: the compiled
+# step is the same). The step passes the last accelerations only where the cd10 switch
+# reads them, so that its call has the bootstrap's signature otherwise.
+_calcforce = jax.jit(calcforce, static_argnums=(7, 8))
+
 # Status bits raised inside a chunk.
 NONFINITE = 1
 NEIGHBOR_OVERFLOW = 2  # a list, cell, large-set or ghost buffer is full
@@ -81,9 +88,9 @@ def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics:
             alpha = jnp.full_like(particles.internal_energy, 1.0) * start
     else:
         alpha = None
-    d = calcforce(particles.position, particles.velocity, particles.internal_energy,
-                  particles.mass, particles.smoothing_length, nbrs, params, physics, search,
-                  alpha)
+    d = _calcforce(particles.position, particles.velocity, particles.internal_energy,
+                   particles.mass, particles.smoothing_length, nbrs, params, physics, search,
+                   alpha, None)
     if d.alpha_loc is not None:
         alpha = jnp.maximum(alpha, d.alpha_loc)
     p = Particles(particles.position, particles.velocity, particles.internal_energy,
@@ -132,8 +139,9 @@ def _halves(physics: Physics, search: NeighborSearch, fixed_dt: float | None):
     def correct(state: SimState, mid, nbrs: NeighborList, params: Params, t_end: Array):
         p = state.particles
         r, v_pred, e_pred, dt, last, a_pred = mid
-        new = calcforce(r, v_pred, e_pred, p.mass, p.smoothing_length, nbrs, params,
-                        physics, search, a_pred, state.derivs.accel)    # CALCFORCE
+        a_prev = state.derivs.accel if physics.viscosity_switch == "cd10" else None
+        new = _calcforce(r, v_pred, e_pred, p.mass, p.smoothing_length, nbrs, params,
+                         physics, search, a_pred, a_prev)               # CALCFORCE
         v = p.velocity + new.accel * dt                                 # KICK
         e = p.internal_energy + new.dedt * dt
         if p.alpha is None:
