@@ -181,9 +181,11 @@ def slot_reduce(sums: tuple, maxes: tuple = ()) -> tuple:
     out to memory and read them back in each. Measured on the 32^3 box (CALCFORCE, jitted,
     medians of 8 alternating calls): float64 225 -> 158 ms, float32 119 -> 102 ms.
 
-    The derivative is the plain one (a ``jax.custom_jvp`` whose tangents are ``jnp.sum``
-    and ``jnp.max``), since a variadic reduction with its own combiner has no derivative
-    rule of its own. Maxima start from -inf (an empty row gives -inf)."""
+    The derivative is the plain reductions' (a ``jax.custom_jvp`` whose tangents are
+    ``jnp.sum`` and ``jnp.max``'s: a max's tangent split equally among ties, as
+    ``jnp.max`` does). JAX's own rule for a variadic reduction goes through a tree of
+    slices and pads. Maxima start from -inf (an empty row gives -inf, with a zero
+    tangent)."""
     sums, maxes = tuple(sums), tuple(maxes)
     return _slot_reduce(sums, maxes)
 
@@ -208,7 +210,8 @@ def _slot_reduce_jvp(primals, tangents):
     d_sums, d_maxes = tangents
     out = _slot_reduce(sums, maxes)
     d_out = tuple(jnp.sum(d, axis=1) for d in d_sums) + tuple(
-        jax.jvp(lambda x: jnp.max(x, axis=1), (x,), (dx,))[1]
+        jax.jvp(lambda x: jnp.max(x, axis=1), (x,), (dx,))[1] if x.shape[1]
+        else jnp.zeros(x.shape[:1] + x.shape[2:], x.dtype)
         for x, dx in zip(maxes, d_maxes, strict=True))
     return out, d_out
 

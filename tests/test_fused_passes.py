@@ -86,3 +86,14 @@ def test_a_run_traces_calcforce_once(monkeypatch):
     res = jaxsph.run("sod", n=60, t_end=0.01)
     assert res.summary["steps"] > 5
     assert len(traced) == 1
+
+
+def test_slot_reduce_derivative_on_empty_rows(terms):
+    a, _, c = terms
+    def loss(a, c):
+        s, m = slot_reduce((a[:, :0],), (c[:, :0],))
+        return jnp.sum(s) + jnp.sum(jnp.where(jnp.isfinite(m), m, 0.0))
+
+    g = jax.grad(loss, argnums=(0, 1))(a, c)
+    for x in g:
+        assert x.shape == a.shape and np.all(np.asarray(x) == 0.0)

@@ -96,7 +96,7 @@ def _newton_solve(sums, consts, mass: Array, h0: Array, physics: Physics,
         def _implicit(primals, tangents):
             start, c, m = primals
             _, dc, dm = tangents
-            h = iterate(start, c, m)
+            h = solve(start, c, m)  # itself: higher derivatives take this rule again
             # d(residual_a)/d(h_b) is diagonal (own-h sums): its diagonal is one JVP of ones.
             diag = jax.jvp(lambda x: residual(x, c, m), (h,), (jnp.ones_like(h),))[1]
             dg = jax.jvp(lambda c_, m_: residual(h, c_, m_), (c, m), (dc, dm))[1]

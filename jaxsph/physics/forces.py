@@ -338,9 +338,10 @@ def _block_terms(blk: PairBlock, velocity: Array, mass: Array, h: Array, rho: Ar
         with jax.named_scope("conductivity"):
             vsig = conductivity_signal(vr, blk.r, row(P)[:, None] - P_j, rho_bar, physics)
             flux = mb * vsig * (row(energy)[:, None] - e_j) / rho_bar * f_bar * blk.r
-    acc = tuple(-coef * blk.dr[..., i] + (0.0 if push is None else push[..., i])
-                for i in range(dim))
-    # The heat flux is a sum of its own: without conduction de/dt is the same to the bit.
+    acc = tuple(-coef * blk.dr[..., i] if push is None
+                else -coef * blk.dr[..., i] + push[..., i] for i in range(dim))
+    # The heat flux is reduced on its own, so that the rest of de/dt does not change (to
+    # the bit) when conduction is switched on.
     out = slot_reduce(acc + (de,) + ((flux,) if conduct else ()),
                       () if mu_slot is None else (mu_slot,))
     accel, dedt = jnp.stack(out[:dim], axis=-1), out[dim]
