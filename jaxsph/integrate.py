@@ -371,6 +371,18 @@ def _tree_where(keep, new, old):
     return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, old)
 
 
+OBSERVED = ("density", "pressure", "sound_speed", "smoothing_length")  # a chunk's saved fields
+
+
+def _observed(observing, state: SimState, nbrs: NeighborList, seen: tuple) -> tuple:
+    """A chunk's ``(fields, overflow bits)`` carry, taken from ``state`` (its derivatives'
+    :data:`OBSERVED` fields) where ``observing``, else kept."""
+    d = state.derivs
+    fields = {k: getattr(d, k) for k in OBSERVED}
+    return (_tree_where(observing, fields, seen[0]),
+            jnp.where(observing, (nbrs.overflow | d.overflow).astype(jnp.int32), seen[1]))
+
+
 def observe(state: SimState, nbrs: NeighborList, params: Params, physics: Physics,
             search: NeighborSearch) -> tuple[dict, Array]:
     """``(fields, overflow bits)``: rho, P, c and h at the state's own time.
@@ -450,12 +462,7 @@ def make_chunk_body(physics: Physics, search: NeighborSearch,
         code = jnp.where(active, code, 0)
         keep = (code == 0) & ~observing
         first = (code != 0) & (status == 0)
-        d = s_new.derivs
-        fields = {"density": d.density, "pressure": d.pressure,
-                  "sound_speed": d.sound_speed, "smoothing_length": d.smoothing_length}
-        seen = (_tree_where(observing, fields, seen[0]),
-                jnp.where(observing, (nb_new.overflow | d.overflow).astype(jnp.int32),
-                          seen[1]))
+        seen = _observed(observing, s_new, nb_new, seen)
         return (_tree_where(keep, s_new, s), _tree_where(keep, nb_new, nb),
                 status | code, jnp.where(first, s_new.step, bad_step),
                 jnp.where(first, particle, bad_particle),
@@ -468,9 +475,7 @@ def chunk_start(state: SimState, nbrs: NeighborList) -> tuple:
     """The carry of :func:`make_chunk_body` at the start of a chunk: nothing flagged yet."""
     minus = jnp.asarray(-1, jnp.int32)
     zero = jnp.zeros((), jnp.int32)
-    h = state.particles.smoothing_length
-    blank = {"density": jnp.zeros_like(h), "pressure": jnp.zeros_like(h),
-             "sound_speed": jnp.zeros_like(h), "smoothing_length": jnp.zeros_like(h)}
+    blank = {k: jnp.zeros_like(state.particles.smoothing_length) for k in OBSERVED}
     return (state, nbrs, zero, minus, minus, zero, (blank, zero))
 
 
@@ -568,12 +573,7 @@ def make_ensemble_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
             code = jnp.where(active & go, code, 0)
             keep = (code == 0) & active & go
             first = (code != 0) & (status == 0)
-            d = s_new.derivs
-            fields = {"density": d.density, "pressure": d.pressure,
-                      "sound_speed": d.sound_speed, "smoothing_length": d.smoothing_length}
-            seen = (_tree_where(observing, fields, seen[0]),
-                    jnp.where(observing, (nb_new.overflow | d.overflow).astype(jnp.int32),
-                              seen[1]))
+            seen = _observed(observing, s_new, nb_new, seen)
             return (_member_where(keep, s_new, s), _member_where(keep, nb_new, nb),
                     status | code, jnp.where(first, s_new.step, bad_step),
                     jnp.where(first, particle, bad_particle),
@@ -582,9 +582,7 @@ def make_ensemble_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
         m = alive.shape[0]
         minus = jnp.full((m,), -1, jnp.int32)
         zero = jnp.zeros((m,), jnp.int32)
-        h = states.particles.smoothing_length
-        blank = {"density": jnp.zeros_like(h), "pressure": jnp.zeros_like(h),
-                 "sound_speed": jnp.zeros_like(h), "smoothing_length": jnp.zeros_like(h)}
+        blank = {k: jnp.zeros_like(states.particles.smoothing_length) for k in OBSERVED}
         init = (states, nbrs, zero, minus, minus, zero, (blank, zero))
         flags = jnp.arange(n_steps + 1) == n_steps
         out, _ = jax.lax.scan(body, init, flags)
