@@ -123,6 +123,7 @@ def summarize(scene: Scene, frames: list[dict], stats: RunStats, precision: str,
                       "retried_chunks": stats.retried_chunks,
                       "compiled_chunks": stats.compiled_chunks,
                       "list_builds": stats.list_builds} | stats.list_info,
+        "programs": {"loaded": stats.programs_loaded, "compiled": stats.programs_compiled},
     }
     if note:
         out["note"] = note

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import programs
 from .driver import (
     FATAL,
     RunStats,
@@ -228,7 +229,11 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     params_b = stack([q.astype(physics.dtype) for q in params])
     place, wrap = _placement(devices)
     dtype = batch.position.dtype
-    boot = jax.jit(jax.vmap(bootstrap, in_axes=(0, 0, 0, None, None)), static_argnums=(3, 4))
+    def boot(batch, nbrs, params_b, physics, search):
+        fn = jax.vmap(partial(bootstrap, physics=physics, search=search))
+        args = (batch, nbrs, params_b)
+        return programs.compiled("ensemble_bootstrap", fn, args, (physics, search))(*args)
+
     states = boot(batch, nbrs, params_b, physics, search)
     bits = int(np.bitwise_or.reduce(np.asarray(states.derivs.overflow)))
     if bits:
@@ -256,10 +261,13 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     def get_chunk(physics, search, nbrs, t_arr):
         key = (physics, search)
         if key not in compiled:
-            fn = jax.jit(wrap(make_ensemble_chunk(physics, search, chunk_steps, fixed_dt)))
+            fn = wrap(make_ensemble_chunk(physics, search, chunk_steps, fixed_dt))
             t0 = _time.perf_counter()
-            compiled[key] = fn.lower(*place(states, nbrs, params_b), t_arr,
-                                     *place(dt_min_arr, jnp.asarray(alive))).compile()
+            # over several devices the leaves' placement leaves no key: compiled, not kept
+            compiled[key] = programs.compiled(
+                "ensemble_chunk", fn, (*place(states, nbrs, params_b), t_arr,
+                                       *place(dt_min_arr, jnp.asarray(alive))),
+                (physics, search, chunk_steps, fixed_dt, len(devices)))
             stats.compile_s += _time.perf_counter() - t0
             stats.compiled_chunks += 1
         return compiled[key]

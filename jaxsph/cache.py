@@ -30,10 +30,15 @@ def cache_dir() -> Path:
 
 
 def enable_compilation_cache(path: str | Path | None = None,
-                             min_compile_seconds: float = 0.0) -> Path | None:
+                             min_compile_seconds: float = 0.0,
+                             keep_programs: bool = True) -> Path | None:
     """Turn on JAX's persistent compilation cache (programs that took longer than
     ``min_compile_seconds`` to compile; by default every program). Returns the directory,
     or None where it cannot be created (the run goes on without a cache).
+
+    With ``keep_programs`` the run's own programs (the step chunk, the first h solve, the
+    bootstrap) are also kept whole, beside it in ``programs/`` (or ``<path>-programs``), so
+    that a later run loads them without tracing them (:mod:`jaxsph.programs`).
 
     Every program, not only the long compilations: the set-up's many small ones (the list
     allocation, the first h solve, the bootstrap) added about 1 s to a second ``jaxsph run
@@ -50,6 +55,11 @@ def enable_compilation_cache(path: str | Path | None = None,
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if keep_programs:
+        from jaxsph.programs import keep_programs as keep
+
+        keep(cache_dir() / "programs" if path is None else where.with_name(where.name
+                                                                            + "-programs"))
     return where
 
 

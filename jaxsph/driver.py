@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import programs
 from .integrate import (
     DT_COLLAPSE,
     H_BEYOND_LIST,
@@ -90,6 +91,8 @@ class RunStats:
     compiled_chunks: int = 0
     neighbor_capacity: int = 0
     list_builds: int = 0  # lists built over the run (in kept chunks), allocations included
+    programs_loaded: int = 0  # compiled programs loaded whole (jaxsph.programs)
+    programs_compiled: int = 0  # programs compiled through jaxsph.programs
     list_info: dict = field(default_factory=dict)  # slots vs real pairs at the end
     recovered_at: list = field(default_factory=list)  # (step, status, detail) per recovery
 
@@ -148,7 +151,6 @@ def make_observer(physics: Physics, search: NeighborSearch) -> Callable:
     return run_observer
 
 
-@partial(jax.jit, static_argnums=(2, 3, 4))
 def _converge_h(particles: Particles, nbrs: NeighborList, physics: Physics,
                 search: NeighborSearch, iterations: int = 50):
     """Solve the initial h to tolerance (the scene's h is only a guess): ``(h, residual,
@@ -157,6 +159,14 @@ def _converge_h(particles: Particles, nbrs: NeighborList, physics: Physics,
     h, _, _, res = solve_smoothing_length(blocks, particles.mass, particles.smoothing_length,
                                           physics, iterations=iterations)
     return h, res, bits
+
+
+def _bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics: Physics,
+               search: NeighborSearch) -> SimState:
+    """:func:`jaxsph.integrate.bootstrap`, compiled (or loaded: :mod:`jaxsph.programs`)."""
+    args = (particles, nbrs, params)
+    return programs.compiled("bootstrap", partial(bootstrap, physics=physics, search=search),
+                             args, (physics, search))(*args)
 
 
 def prepare(particles: Particles, params: Params, physics: Physics,
@@ -184,7 +194,10 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     kept = False  # the list keeps sizes from an earlier h (re-allocate it for the run)
     grown = False  # a buffer filled and was grown: keep what that taught
     for _ in range(20):
-        h, res, bits = _converge_h(particles, nbrs, physics, search)
+        args = (particles, nbrs)
+        h, res, bits = programs.compiled(
+            "converge_h", partial(_converge_h, physics=physics, search=search), args,
+            (physics, search))(*args)
         if int(bits):  # a pair block was full: its pairs were cut short, so h is not valid
             search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
                                     settings, previous=search, grow=int(bits))
@@ -355,14 +368,14 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     physics = physics_for(physics, mesh)
     settings = neighbor or NeighborSettings()
     stats = RunStats()
+    counts = dict(programs.COUNTS)
     t_setup = _time.perf_counter()
     particles, search, nbrs = prepare(particles, params, physics, settings)
     stats.list_builds = 1
     params = params.astype(physics.dtype)
     dtype = particles.position.dtype
     particles, nbrs = place(particles), place(nbrs)
-    state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
-        particles, nbrs, params, physics=physics, search=search))
+    state = place(_bootstrap(particles, nbrs, params, physics, search))
     jax.block_until_ready(state)
     stats.setup_s = _time.perf_counter() - t_setup
     if int(state.derivs.overflow):
@@ -370,8 +383,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
                                 settings, previous=search, grow=int(state.derivs.overflow))
         stats.list_builds += 1
         nbrs = place(nbrs)
-        state = place(jax.jit(bootstrap, static_argnames=("physics", "search"))(
-            particles, nbrs, params, physics=physics, search=search))
+        state = place(_bootstrap(particles, nbrs, params, physics, search))
     first_dt = fixed_dt if fixed_dt is not None else float(state.derivs.dt)
     if not np.isfinite(float(state.derivs.dt)) and fixed_dt is None:
         first_dt = t_end
@@ -448,6 +460,8 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     stats.steps = int(state.step)
     stats.neighbor_capacity = int(nbrs.idx.shape[1])
     stats.list_info = list_stats(search, nbrs, nbrs.h)
+    stats.programs_loaded = programs.COUNTS["loaded"] - counts["loaded"]
+    stats.programs_compiled = programs.COUNTS["compiled"] - counts["compiled"]
     if not frames or frames[-1]["step"] != int(state.step):
         last = frame_of(state, observe_at(state, nbrs, params))
         if on_frame is not None:

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from . import programs
 from .boundary import outside_walls
 from .neighbors import NeighborList, NeighborSearch, make_space
 from .pairs import make_pairs
@@ -533,12 +534,14 @@ def compile_chunk(physics: Physics, search: NeighborSearch, n_steps: int, state:
     if dispatch is None:
         dispatch = dispatch_steps(search, int(nbrs.idx.shape[0]))
     if dispatch:
-        body = jax.jit(make_chunk_body(physics, search, fixed_dt)).lower(
-            jax.eval_shape(chunk_start, state, nbrs), jnp.asarray(False), params, t_end,
-            dt_min).compile()
+        body = programs.compiled(
+            "chunk_body", make_chunk_body(physics, search, fixed_dt),
+            (jax.eval_shape(chunk_start, state, nbrs), jnp.asarray(False), params, t_end,
+             dt_min), (physics, search, fixed_dt))
         return make_dispatched_chunk(body, n_steps, with_observe)
-    fn = jax.jit(make_chunk(physics, search, n_steps, fixed_dt, with_observe))
-    return fn.lower(state, nbrs, params, t_end, dt_min).compile()
+    return programs.compiled(
+        "chunk", make_chunk(physics, search, n_steps, fixed_dt, with_observe),
+        (state, nbrs, params, t_end, dt_min), (physics, search, n_steps, fixed_dt, with_observe))
 
 
 RECOVERABLE = NEIGHBOR_OVERFLOW | H_BEYOND_LIST | H_NOT_CONVERGED

@@ -100,8 +100,9 @@ def _cli(args, env, timeout=300):
 
 def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     """On by default under $XDG_CACHE_HOME/jaxsph/xla: a second run finds every program
-    it keeps there (no new entries), prints none of the CPU loader's warnings and ends in
-    the same state; --no-compile-cache keeps nothing, and errors still reach stderr."""
+    it keeps there (no new entries), loads the run's own programs whole from programs/,
+    prints none of the CPU loader's warnings and ends in the same state; --no-compile-cache
+    keeps nothing, and errors still reach stderr."""
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg")}
     env.pop("JAXSPH_COMPILE_CACHE", None)
     env.pop("JAXSPH_CACHE", None)
@@ -114,6 +115,12 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     second = _cli(run + ["--out", str(tmp_path / "b")], env)
     assert second.returncode == 0, second.stderr
     assert sorted(p.name for p in cache.iterdir()) == kept
+    # the run's own programs are kept whole beside it, and the second run loads them all
+    kept_whole = sorted(p.name for p in (cache.parent / "programs").iterdir())
+    assert {name.split("-")[0] for name in kept_whole} == {"bootstrap", "chunk", "converge_h"}
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["programs"] == {"loaded": len(kept_whole), "compiled": 0}
+    assert sorted(p.name for p in (cache.parent / "programs").iterdir()) == kept_whole
     assert "cpu_aot_loader" not in second.stderr and "machine feature" not in second.stderr
     with h5py.File(tmp_path / "a" / "final.h5") as a, h5py.File(tmp_path / "b" / "final.h5") as b:
         for k in ("position", "velocity", "internal_energy"):
@@ -122,6 +129,7 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     off = _cli(run + ["--out", str(tmp_path / "c"), "--no-compile-cache"], env_off)
     assert off.returncode == 0, off.stderr
     assert not (tmp_path / "off" / "jaxsph" / "xla").exists()
+    assert not (tmp_path / "off" / "jaxsph" / "programs").exists()
     bad = _cli(["run", "sod", "--set", "p_right=-0.1", "--out", str(tmp_path / "d")], env)
     assert bad.returncode == 2
     assert bad.stderr.strip() == "jaxsph: error: p_right must be >= 0, got -0.1"

@@ -1,0 +1,132 @@
+"""Compiled programs kept whole between runs (jaxsph.programs): a kept program loads in
+place of tracing and compiling, gives the same numbers bit for bit, and is never taken for
+a program it is not."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsph
+from jaxsph import programs
+
+
+@pytest.fixture
+def kept(tmp_path):
+    programs.clear_memory()
+    where = programs.keep_programs(tmp_path / "programs")
+    yield where
+    programs.keep_programs(None)
+    programs.clear_memory()
+
+
+def _final(res):
+    p = res.final.particles
+    return [np.asarray(x) for x in (p.position, p.velocity, p.internal_energy,
+                                    p.smoothing_length)]
+
+
+def test_a_second_run_loads_its_programs_and_ends_bit_for_bit_the_same(kept):
+    first = jaxsph.run("sod", n=120, t_end=0.02)
+    made = first.summary["programs"]["compiled"]
+    assert first.summary["programs"]["loaded"] == 0
+    names = sorted(p.name.split("-")[0] for p in kept.iterdir())
+    assert len(names) == made and set(names) == {"bootstrap", "chunk", "converge_h"}
+    programs.clear_memory()  # as a new process: only the files remain
+    second = jaxsph.run("sod", n=120, t_end=0.02)
+    assert second.summary["programs"] == {"loaded": made, "compiled": 0}
+    assert second.stats.steps == first.stats.steps > 0
+    for a, b in zip(_final(first), _final(second), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # another resolution is another program: compiled, not loaded
+    programs.clear_memory()
+    other = jaxsph.run("sod", n=100, t_end=0.02)
+    assert other.summary["programs"]["compiled"] >= 3
+
+
+def _key(fn_statics, x):
+    return programs.program_key("f", (x,), fn_statics)
+
+
+def test_the_key_follows_statics_shapes_dtypes_and_the_source(monkeypatch):
+    x = jnp.zeros(4)
+    base = _key((1.0, "m4"), x)
+    assert base is not None and base == _key((1.0, "m4"), jnp.ones(4))
+    assert _key((1.0, "m4"), x) != _key((1.5, "m4"), x)
+    assert _key((1.0, "m4"), x) != _key((1.0, "m6"), x)
+    assert base != _key((1.0, "m4"), jnp.zeros(5))
+    assert base != _key((1.0, "m4"), jnp.zeros(4, jnp.float32))
+    assert base != _key((1.0, "m4"), (x,))  # another tree
+    assert base != programs.program_key("g", (x,), (1.0, "m4"))
+    monkeypatch.setattr(programs, "source_digest", lambda: "another build")
+    assert base != _key((1.0, "m4"), x)
+
+
+def test_no_key_without_a_stable_text(kept):
+    """A static without a value repr (an address) gives no key: such a program is compiled
+    and works, and nothing is written."""
+    def scale(y):
+        return 2.0 * y
+
+    assert programs.program_key("f", (jnp.zeros(3),), (scale,)) is None
+    prog = programs.compiled("f", scale, (jnp.zeros(3),), (scale,))
+    np.testing.assert_array_equal(prog(jnp.arange(3.0)), [0.0, 2.0, 4.0])
+    assert list(kept.iterdir()) == []
+
+
+def test_a_damaged_file_is_compiled_again(kept):
+    def f(y):
+        return jnp.sin(y) + 1.0
+
+    x = jnp.linspace(0.0, 1.0, 8)
+    programs.compiled("sin1", f, (x,), ("sin1",))
+    (path,) = kept.iterdir()
+    path.write_bytes(path.read_bytes()[:100])  # truncated, as by a full disk
+    programs.clear_memory()
+    before = dict(programs.COUNTS)
+    prog = programs.compiled("sin1", f, (x,), ("sin1",))
+    assert programs.COUNTS["compiled"] == before["compiled"] + 1
+    assert programs.COUNTS["loaded"] == before["loaded"]
+    np.testing.assert_array_equal(prog(x), jax.jit(f)(x))
+    programs.clear_memory()
+    again = programs.compiled("sin1", f, (x,), ("sin1",))  # the rewritten file loads
+    assert programs.COUNTS["loaded"] == before["loaded"] + 1
+    np.testing.assert_array_equal(again(x), jax.jit(f)(x))
+
+
+def test_the_cache_switch_keeps_programs_beside_the_xla_cache(tmp_path):
+    from jaxsph.cache import enable_compilation_cache
+
+    old = (jax.config.jax_compilation_cache_dir,
+           jax.config.jax_persistent_cache_min_compile_time_secs,
+           jax.config.jax_persistent_cache_min_entry_size_bytes)
+    try:
+        enable_compilation_cache(tmp_path / "xla")
+        assert programs.programs_dir() == tmp_path / "xla-programs"
+        programs.keep_programs(None)
+        enable_compilation_cache(tmp_path / "xla", keep_programs=False)
+        assert programs.programs_dir() is None
+    finally:
+        programs.keep_programs(None)
+        for name, value in zip(("jax_compilation_cache_dir",
+                                "jax_persistent_cache_min_compile_time_secs",
+                                "jax_persistent_cache_min_entry_size_bytes"), old, strict=True):
+            jax.config.update(name, value)
+
+
+def test_an_ensemble_loads_its_programs_too(kept):
+    def run():
+        before = dict(programs.COUNTS)
+        res = jaxsph.ensemble("sod", vary=["alpha=0.5,1.5"], n=100, t_end=0.004)
+        return res, {k: programs.COUNTS[k] - before[k] for k in ("loaded", "compiled")}
+
+    first, made = run()
+    assert made["loaded"] == 0 and made["compiled"] >= 2
+    assert {"ensemble_bootstrap", "ensemble_chunk"} <= {
+        p.name.split("-")[0] for p in kept.iterdir()}
+    programs.clear_memory()
+    second, again = run()
+    assert again == {"loaded": made["compiled"], "compiled": 0}
+    for fa, fb in zip(first.frames, second.frames, strict=True):
+        for k in ("position", "velocity", "internal_energy"):
+            np.testing.assert_array_equal(fa[-1][k], fb[-1][k])
