@@ -212,6 +212,7 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     the device count. Default: every device of this process (``jax.local_devices()``).
     """
     check_run_args(t_end, fixed_dt, chunk_steps)
+    fixed_dt = None if fixed_dt is None else float(fixed_dt)  # a number the programs key
     marks = sorted(float(t) for t in save_times)
     if marks and not (marks[0] > 0 and marks[-1] <= t_end):
         raise ValueError(f"save_times must lie in (0, t_end = {t_end}], got {marks[0]:g} .. "

@@ -364,6 +364,7 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
             carries the last good state and the frames so far.
     """
     check_run_args(t_end, fixed_dt, chunk_steps)
+    fixed_dt = None if fixed_dt is None else float(fixed_dt)  # a number the programs key
     place = placer(mesh, None if mesh is None else particles.n)
     physics = physics_for(physics, mesh)
     settings = neighbor or NeighborSettings()

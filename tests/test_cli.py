@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -121,10 +122,19 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["programs"] == {"loaded": len(kept_whole), "compiled": 0}
     assert sorted(p.name for p in (cache.parent / "programs").iterdir()) == kept_whole
+    # without programs/ the run's programs come from JAX's cache, whose executables do not
+    # serialize whole: none is kept, and the run ends in the same state
+    shutil.rmtree(cache.parent / "programs")
+    third = _cli(run + ["--out", str(tmp_path / "b3")], env)
+    assert third.returncode == 0, third.stderr
+    assert json.loads((tmp_path / "b3" / "summary.json").read_text())["programs"]["loaded"] == 0
+    assert not list((cache.parent / "programs").iterdir())
     assert "cpu_aot_loader" not in second.stderr and "machine feature" not in second.stderr
-    with h5py.File(tmp_path / "a" / "final.h5") as a, h5py.File(tmp_path / "b" / "final.h5") as b:
-        for k in ("position", "velocity", "internal_energy"):
-            np.testing.assert_array_equal(a[k][:], b[k][:])
+    for other in ("b", "b3"):
+        with (h5py.File(tmp_path / "a" / "final.h5") as a,
+              h5py.File(tmp_path / other / "final.h5") as b):
+            for k in ("position", "velocity", "internal_energy"):
+                np.testing.assert_array_equal(a[k][:], b[k][:])
     env_off = {**env, "XDG_CACHE_HOME": str(tmp_path / "off")}
     off = _cli(run + ["--out", str(tmp_path / "c"), "--no-compile-cache"], env_off)
     assert off.returncode == 0, off.stderr

@@ -130,3 +130,99 @@ def test_an_ensemble_loads_its_programs_too(kept):
     for fa, fb in zip(first.frames, second.frames, strict=True):
         for k in ("position", "velocity", "internal_energy"):
             np.testing.assert_array_equal(fa[-1][k], fb[-1][k])
+
+
+def test_a_loaded_program_that_fails_to_run_is_compiled_again(kept, monkeypatch):
+    """An executable can load and then fail on its first call (one that JAX's persistent
+    cache had loaded serializes without its kernels: "Function ... not found"); the first
+    call is checked, the file dropped and the program compiled afresh."""
+    from jax.experimental import serialize_executable
+
+    def f(y):
+        return jnp.cos(y) * 3.0
+
+    x = jnp.linspace(0.0, 2.0, 16)
+    programs.compiled("cos3", f, (x,), ("cos3",))
+    (path,) = kept.iterdir()
+    programs.clear_memory()
+
+    def broken(*args):
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_cosine not found")
+
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", lambda *a, **k: broken)
+    before = dict(programs.COUNTS)
+    prog = programs.compiled("cos3", f, (x,), ("cos3",))
+    np.testing.assert_array_equal(prog(x), jax.jit(f)(x))
+    assert programs.COUNTS["failed"] == before["failed"] + 1
+    assert not path.exists()
+    np.testing.assert_array_equal(prog(x), jax.jit(f)(x))  # and it goes on running
+
+
+def test_no_key_for_what_a_repr_rounds_or_code_outside_the_digest(monkeypatch):
+    """An array static (its repr rounds to 8 digits: 1.23456e-4 and 1.234564e-4 print
+    alike) and a kernel class from outside jaxsph give no key."""
+    import dataclasses
+
+    from jaxsph import kernels
+
+    x = (jnp.zeros(3),)
+    assert programs.program_key("f", x, (1.23456e-4,)) != programs.program_key(
+        "f", x, (1.234564e-4,))
+    assert programs.program_key("f", x, (jnp.asarray(1.23456e-4),)) is None
+    assert programs.program_key("f", x, (np.ones(2),)) is None
+
+    @dataclasses.dataclass(frozen=True)
+    class Outside:
+        a: float = 1.0
+
+    assert programs.program_key("f", x, (Outside(),)) is None  # not jaxsph's dataclass
+    m4 = kernels.KERNELS["m4"]
+
+    class MyM4(type(m4)):
+        pass
+
+    MyM4.__module__ = "user_code"
+    monkeypatch.setitem(kernels.KERNELS, "m4", MyM4())
+    assert programs.program_key("f", x, (1.0,)) is None
+
+
+def test_the_key_follows_the_settings_tracing_reads(monkeypatch):
+    from jaxsph import integrate, pairs
+
+    x = (jnp.zeros(3),)
+    base = programs.program_key("f", x, ())
+    monkeypatch.setattr(pairs, "CHUNK_SLOTS", pairs.CHUNK_SLOTS // 2)
+    smaller = programs.program_key("f", x, ())
+    monkeypatch.setattr(integrate, "SNAP", 2 * integrate.SNAP)
+    assert len({base, smaller, programs.program_key("f", x, ())}) == 3
+
+
+def test_a_file_of_another_key_is_not_loaded(kept):
+    def f(y):
+        return y * y
+
+    def g(y):
+        return y + y
+
+    x = jnp.arange(4.0)
+    programs.compiled("sq", f, (x,), ("sq",))
+    programs.compiled("db", g, (x,), ("db",))
+    sq, db = (next(kept.glob(f"{n}-*")) for n in ("sq", "db"))
+    sq.write_bytes(db.read_bytes())  # g's program under f's name
+    programs.clear_memory()
+    prog = programs.compiled("sq", f, (x,), ("sq",))
+    np.testing.assert_array_equal(prog(x), x * x)
+
+
+def test_the_directory_is_pruned_least_recently_used_first(kept):
+    import os
+
+    x = jnp.arange(3.0)
+    for i in range(3):
+        programs.compiled(f"p{i}", lambda y, i=i: y + i, (x,), (f"p{i}",))
+    files = sorted(kept.iterdir())
+    for age, path in enumerate(sorted(files, key=lambda p: p.name)):
+        os.utime(path, (1e9 + age, 1e9 + age))  # p0 oldest
+    size = sum(p.stat().st_size for p in files)
+    programs._prune(kept, limit=size - 1)
+    assert sorted(p.name.split("-")[0] for p in kept.iterdir()) == ["p1", "p2"]
