@@ -35,7 +35,8 @@ cache switch (:func:`jaxsph.cache.enable_compilation_cache`) does, under ``progr
 cache directory. Without one, :func:`compiled` still reuses programs within the process.
 JAX's persistent cache must not serve a program that is to be kept (an executable it
 loaded serializes without its kernels), so kept programs are compiled under names of their
-own (:func:`_compile`).
+own (:func:`_compile`), and one that the cache served all the same (its file here deleted
+or pruned) is compiled once more under a fresh name before it is kept.
 """
 
 from __future__ import annotations
@@ -259,9 +260,17 @@ def compiled(name: str, fn: Callable, args: tuple, statics: Any = ()) -> Callabl
     prog = None if path is None else _load(path, key, lambda: _compile(fn, args, None))
     if prog is None:
         hits = _cache_hits()
-        prog = _compile(fn, args, None if path is None else f"jaxsph_{name}_{key[:16]}")
+        label = None if path is None else f"jaxsph_{name}_{key[:16]}"
+        prog = _compile(fn, args, label)
         COUNTS["compiled"] += 1
-        if path is not None and _cache_hits() == hits:
+        if path is not None and _cache_hits() != hits:
+            # JAX's cache served it (its file here was deleted or pruned): compile it once
+            # more under a name no cache holds, to keep an executable that serializes whole
+            prog = _compile(fn, args, f"{label}_{os.urandom(4).hex()}")
+            COUNTS["compiled"] += 1
+            if _cache_hits() != hits + 1:
+                path = None
+        if path is not None:
             _keep(prog, path, key)
     if key is not None:
         _memo[key] = prog
@@ -277,7 +286,8 @@ def _compile(fn: Callable, args: tuple, label: str | None):
     a program by its module (whose name is part of it), never serves it: an executable that
     cache loaded serializes without its compiled kernels, and the copy fails when it runs
     ("Function ... not found"). Should the cache serve it anyway (its file here was
-    deleted, say), :func:`compiled` keeps nothing (:func:`_cache_hits`)."""
+    deleted, say), :func:`compiled` compiles it again under a fresh name
+    (:func:`_cache_hits` tells)."""
     if label is not None:
         inner = fn
 

@@ -122,15 +122,20 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["programs"] == {"loaded": len(kept_whole), "compiled": 0}
     assert sorted(p.name for p in (cache.parent / "programs").iterdir()) == kept_whole
-    # without programs/ the run's programs come from JAX's cache, whose executables do not
-    # serialize whole: none is kept, and the run ends in the same state
+    # without programs/ JAX's cache serves the run's programs, and its executables do not
+    # serialize whole (they fail to run once loaded): each is compiled once more to be
+    # kept, and the next run loads those and ends in the same state
     shutil.rmtree(cache.parent / "programs")
     third = _cli(run + ["--out", str(tmp_path / "b3")], env)
     assert third.returncode == 0, third.stderr
-    assert json.loads((tmp_path / "b3" / "summary.json").read_text())["programs"]["loaded"] == 0
-    assert not list((cache.parent / "programs").iterdir())
+    summary = json.loads((tmp_path / "b3" / "summary.json").read_text())
+    assert summary["programs"] == {"loaded": 0, "compiled": 2 * len(kept_whole)}
+    fourth = _cli(run + ["--out", str(tmp_path / "b4")], env)
+    assert fourth.returncode == 0, fourth.stderr
+    summary = json.loads((tmp_path / "b4" / "summary.json").read_text())
+    assert summary["programs"] == {"loaded": len(kept_whole), "compiled": 0}
     assert "cpu_aot_loader" not in second.stderr and "machine feature" not in second.stderr
-    for other in ("b", "b3"):
+    for other in ("b", "b3", "b4"):
         with (h5py.File(tmp_path / "a" / "final.h5") as a,
               h5py.File(tmp_path / other / "final.h5") as b):
             for k in ("position", "velocity", "internal_energy"):
