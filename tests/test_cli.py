@@ -122,24 +122,8 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["programs"] == {"loaded": len(kept_whole), "compiled": 0}
     assert sorted(p.name for p in (cache.parent / "programs").iterdir()) == kept_whole
-    # without programs/ JAX's cache serves the run's programs, and its executables do not
-    # serialize whole (they fail to run once loaded): each is compiled once more to be
-    # kept, and the next run loads those and ends in the same state
-    shutil.rmtree(cache.parent / "programs")
-    third = _cli(run + ["--out", str(tmp_path / "b3")], env)
-    assert third.returncode == 0, third.stderr
-    summary = json.loads((tmp_path / "b3" / "summary.json").read_text())
-    assert summary["programs"] == {"loaded": 0, "compiled": 2 * len(kept_whole)}
-    fourth = _cli(run + ["--out", str(tmp_path / "b4")], env)
-    assert fourth.returncode == 0, fourth.stderr
-    summary = json.loads((tmp_path / "b4" / "summary.json").read_text())
-    assert summary["programs"] == {"loaded": len(kept_whole), "compiled": 0}
     assert "cpu_aot_loader" not in second.stderr and "machine feature" not in second.stderr
-    for other in ("b", "b3", "b4"):
-        with (h5py.File(tmp_path / "a" / "final.h5") as a,
-              h5py.File(tmp_path / other / "final.h5") as b):
-            for k in ("position", "velocity", "internal_energy"):
-                np.testing.assert_array_equal(a[k][:], b[k][:])
+    _same_final(tmp_path / "a", tmp_path / "b")
     env_off = {**env, "XDG_CACHE_HOME": str(tmp_path / "off")}
     off = _cli(run + ["--out", str(tmp_path / "c"), "--no-compile-cache"], env_off)
     assert off.returncode == 0, off.stderr
@@ -148,6 +132,38 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     bad = _cli(["run", "sod", "--set", "p_right=-0.1", "--out", str(tmp_path / "d")], env)
     assert bad.returncode == 2
     assert bad.stderr.strip() == "jaxsph: error: p_right must be >= 0, got -0.1"
+
+
+def _same_final(a_dir, b_dir):
+    with h5py.File(a_dir / "final.h5") as a, h5py.File(b_dir / "final.h5") as b:
+        for k in ("position", "velocity", "internal_energy"):
+            np.testing.assert_array_equal(a[k][:], b[k][:])
+
+
+@pytest.mark.slow
+def test_programs_that_jax_cache_serves_are_compiled_afresh_to_be_kept(tmp_path):
+    """Without programs/ (deleted, pruned) but with JAX's cache warm, JAX's cache serves
+    the run's programs, and its executables do not serialize whole (once loaded they fail
+    to run): each is compiled once more to be kept, and the next run loads those and ends
+    in the same state."""
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg")}
+    env.pop("JAXSPH_COMPILE_CACHE", None)
+    env.pop("JAXSPH_CACHE", None)
+    run = ["run", "sod", "--n", "120", "--t-end", "0.02", "--quiet"]
+    assert _cli(run + ["--out", str(tmp_path / "a")], env).returncode == 0
+    programs = tmp_path / "xdg" / "jaxsph" / "programs"
+    made = len(list(programs.iterdir()))
+    shutil.rmtree(programs)
+    again = _cli(run + ["--out", str(tmp_path / "b")], env)
+    assert again.returncode == 0, again.stderr
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["programs"] == {"loaded": 0, "compiled": 2 * made}
+    last = _cli(run + ["--out", str(tmp_path / "c")], env)
+    assert last.returncode == 0, last.stderr
+    summary = json.loads((tmp_path / "c" / "summary.json").read_text())
+    assert summary["programs"] == {"loaded": made, "compiled": 0}
+    _same_final(tmp_path / "a", tmp_path / "b")
+    _same_final(tmp_path / "a", tmp_path / "c")
 
 
 def test_the_compile_cache_switch():

@@ -114,6 +114,7 @@ def test_the_cache_switch_keeps_programs_beside_the_xla_cache(tmp_path):
             jax.config.update(name, value)
 
 
+@pytest.mark.slow
 def test_an_ensemble_loads_its_programs_too(kept):
     def run():
         before = dict(programs.COUNTS)
