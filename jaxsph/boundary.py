@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._host import device_array
 from ._jaxmd import space
 
 SIDE_KINDS = ("wall", "open")
@@ -120,9 +121,9 @@ def make_displacement(box: Sequence[float], boundary: Boundary, dtype) -> Callab
     Uses ``jax_md.space.periodic_displacement`` on the periodic axes; open and wall axes take
     the plain difference.
     """
-    side = jnp.asarray(box, dtype)
+    side = device_array(box, dtype)
     per = periodic_axes(boundary)
-    mask = jnp.asarray(per)
+    mask = device_array(per)
 
     def displacement(ra: Array, rb: Array) -> Array:
         d = ra - rb
@@ -136,9 +137,9 @@ def make_displacement(box: Sequence[float], boundary: Boundary, dtype) -> Callab
 
 def make_shift(box: Sequence[float], boundary: Boundary, dtype) -> Callable:
     """``shift(R [n, dim], dR [n, dim])``: move and wrap the periodic axes back into ``[0, L)``."""
-    side = jnp.asarray(box, dtype)
+    side = device_array(box, dtype)
     per = periodic_axes(boundary)
-    mask = jnp.asarray(per)
+    mask = device_array(per)
 
     def shift(position: Array, dr: Array) -> Array:
         moved = position + dr

@@ -23,6 +23,9 @@ Recoverable trouble that persists past ``max_retries`` is fatal too: "unstable" 
 retries met it at different steps (round-off being amplified), "neighbors" or "h_solve"
 where they met it at the same one.
 
+The bootstrap (the first CALCFORCE) is the first chunk program's own pass of length zero
+from a blank state; where it overflows a buffer, the list is grown and it runs again.
+
 Inside a chunk the state freezes at the first step that raises a bit, so nothing computed
 before it is lost. Recoverable trouble is handled first: a truncated list can itself cause
 the other flags.
@@ -36,10 +39,10 @@ from dataclasses import dataclass, field
 from functools import partial
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import programs
+from ._host import device_array
 from .integrate import (
     DT_COLLAPSE,
     H_BEYOND_LIST,
@@ -49,7 +52,7 @@ from .integrate import (
     NONFINITE,
     WALL_CROSSED,
     SimState,
-    bootstrap,
+    blank_state,
     compile_chunk,
     observe,
 )
@@ -80,7 +83,7 @@ class RunStats:
 
     steps: int = 0
     chunks: int = 0
-    setup_s: float = 0.0  # validation, allocation, initial h solve, bootstrap (with compiling)
+    setup_s: float = 0.0  # validation, allocation, initial h solve, bootstrap (not compiling)
     compile_s: float = 0.0  # compiling the step chunks
     run_s: float = 0.0
     reallocations: int = 0
@@ -161,14 +164,6 @@ def _converge_h(particles: Particles, nbrs: NeighborList, physics: Physics,
     return h, res, bits
 
 
-def _bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics: Physics,
-               search: NeighborSearch) -> SimState:
-    """:func:`jaxsph.integrate.bootstrap`, compiled (or loaded: :mod:`jaxsph.programs`)."""
-    args = (particles, nbrs, params)
-    return programs.compiled("bootstrap", partial(bootstrap, physics=physics, search=search),
-                             args, (physics, search))(*args)
-
-
 def prepare(particles: Particles, params: Params, physics: Physics,
             settings: NeighborSettings | None = None):
     """Validate, allocate the neighbour list and solve the initial h (host side).
@@ -208,7 +203,7 @@ def prepare(particles: Particles, params: Params, physics: Physics,
                              "check masses and positions")
         particles = Particles(particles.position, particles.velocity,
                               particles.internal_energy, particles.mass, h, particles.alpha)
-        ratio = np.asarray(h / nbrs.h)
+        ratio = np.asarray(h) / np.asarray(nbrs.h)
         if (ratio.max() <= settings.cutoff_margin and float(res) <= physics.h_tolerance):
             if ratio.min() < 0.9 or (kept and not grown):
                 search, nbrs = allocate(physics, particles.position, h, settings)
@@ -370,31 +365,20 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
     settings = neighbor or NeighborSettings()
     stats = RunStats()
     counts = dict(programs.COUNTS)
+    marks = None if save_times is None else sorted(float(t) for t in save_times)
+    if marks and not (marks[0] > 0 and marks[-1] <= t_end):
+        raise ValueError(f"save times must lie in (0, t_end = {t_end}], got {marks[0]:g} .. "
+                         f"{marks[-1]:g}")
     t_setup = _time.perf_counter()
     particles, search, nbrs = prepare(particles, params, physics, settings)
     stats.list_builds = 1
     params = params.astype(physics.dtype)
     dtype = particles.position.dtype
     particles, nbrs = place(particles), place(nbrs)
-    state = place(_bootstrap(particles, nbrs, params, physics, search))
-    jax.block_until_ready(state)
-    stats.setup_s = _time.perf_counter() - t_setup
-    if int(state.derivs.overflow):
-        search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
-                                settings, previous=search, grow=int(state.derivs.overflow))
-        stats.list_builds += 1
-        nbrs = place(nbrs)
-        state = place(_bootstrap(particles, nbrs, params, physics, search))
-    first_dt = fixed_dt if fixed_dt is not None else float(state.derivs.dt)
-    if not np.isfinite(float(state.derivs.dt)) and fixed_dt is None:
-        first_dt = t_end
-    if dt_min is None:  # with a fixed step the criteria only advise; nothing collapses
-        dt_min = 1e-6 * first_dt if fixed_dt is None else 0.0
+    # The bootstrap is the chunk's own step of length zero from the blank state (one
+    # program fewer to compile: integrate.make_chunk's ``boot``).
+    state = place(blank_state(particles, params, physics))
     frames: list = []
-    marks = None if save_times is None else sorted(float(t) for t in save_times)
-    if marks and not (marks[0] > 0 and marks[-1] <= t_end):
-        raise ValueError(f"save times must lie in (0, t_end = {t_end}], got {marks[0]:g} .. "
-                         f"{marks[-1]:g}")
 
     def take(frame):
         if on_frame is not None:
@@ -405,9 +389,8 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         elif save_frames:
             frames.append(frame)
 
-    take(frame_of(state))
-    t_end_arr = jnp.asarray(t_end, dtype)
-    dt_min_arr = jnp.asarray(dt_min, dtype)
+    t_end_arr = device_array(t_end, dtype)
+    dt_min_arr = zero = device_array(0.0, dtype)  # dt_min follows from the first step
     compiled: dict = {}
     observers: dict = {}
     ctx = {"physics": physics, "settings": settings, "search": search, "nbrs": nbrs,
@@ -422,7 +405,8 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
             # placement anew); on one device, large lists dispatch step by step.
             compiled[key] = compile_chunk(physics, search, chunk_steps, place(state),
                                           place(nbrs), params, t_end_arr, dt_min_arr,
-                                          fixed_dt, dispatch=False if mesh is not None else None)
+                                          fixed_dt, dispatch=False if mesh is not None else None,
+                                          boot=True)
             stats.compile_s += _time.perf_counter() - t0
             stats.compiled_chunks += 1
         return compiled[key]
@@ -441,12 +425,41 @@ def run(particles: Particles, params: Params, physics: Physics, t_end: float, *,
         return SimulationError(message, cause=cause, step=step, particle=particle,
                                last_good=last_good, frames=frames)
 
+    compile_s = stats.compile_s
+    for _ in range(max_retries + 1):  # the bootstrap, with a larger list while one overflows
+        fn = get_chunk(physics, search, nbrs)
+        booted, booted_nbrs, status, _, _, detail, _ = fn(state, nbrs, params, zero, zero,
+                                                          boot=True)
+        if not int(status) & NEIGHBOR_OVERFLOW:
+            break
+        search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
+                                settings, previous=search, grow=int(detail))
+        stats.list_builds += 1
+        stats.reallocations += 1
+        nbrs = place(nbrs)
+    else:
+        raise fail("neighbors", f"the first force evaluation overflowed its neighbour "
+                   f"buffers (status {int(status)}) after {max_retries} larger lists", 0, None,
+                   state)
+    stats.list_builds += int(booted_nbrs.builds) - int(nbrs.builds)
+    state, nbrs = booted, booted_nbrs
+    jax.block_until_ready(state)
+    stats.setup_s = _time.perf_counter() - t_setup - (stats.compile_s - compile_s)
+    first_dt = fixed_dt if fixed_dt is not None else float(state.derivs.dt)
+    if not np.isfinite(float(state.derivs.dt)) and fixed_dt is None:
+        first_dt = t_end
+    if dt_min is None:  # with a fixed step the criteria only advise; nothing collapses
+        dt_min = 1e-6 * first_dt if fixed_dt is None else 0.0
+    dt_min_arr = device_array(dt_min, dtype)
+    take(frame_of(state))
+    ctx["search"], ctx["nbrs"], ctx["margin"] = search, nbrs, float(nbrs.base_margin)
+
     retries = 0
     t_stop = float(t_end_arr)  # t_end as the run's dtype represents it (f32 rounds it)
     targets = [t_stop] if marks is None else [
-        float(jnp.asarray(t, dtype)) for t in marks if t < t_end] + [t_stop]
+        float(np.asarray(t, dtype)) for t in marks if t < t_end] + [t_stop]
     for target in targets:
-        t_end_arr = jnp.asarray(target, dtype)
+        t_end_arr = device_array(target, dtype)
         seen = None
         while float(state.time) < target:
             state, seen, retries = _advance(state, params, ctx, stats, get_chunk, t_end_arr,

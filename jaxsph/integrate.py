@@ -15,7 +15,9 @@
   steps that freeze at the first step raising a status bit, so its output is always the
   last good state. :func:`compile_chunk` compiles it as the driver runs it: one loop, or
   for large smooth lists one step (:func:`make_chunk_body`) called k times from the host
-  (:func:`make_dispatched_chunk`), which XLA's CPU runtime runs faster.
+  (:func:`make_dispatched_chunk`), which XLA's CPU runtime runs faster. The driver takes
+  the bootstrap from the same program (its ``boot`` pass from a :func:`blank_state`), so a
+  run compiles no program for it.
 
 The run ends exactly at ``t_end``: the last step is shortened to land on it.
 """
@@ -23,6 +25,7 @@ The run ends exactly at ``t_end``: the last step is shortened to land on it.
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 
 import equinox as eqx
 import jax
@@ -31,6 +34,7 @@ import numpy as np
 from jax import Array
 
 from . import programs
+from ._host import device_array
 from .boundary import outside_walls
 from .neighbors import NeighborList, NeighborSearch, make_space
 from .pairs import make_pairs
@@ -76,19 +80,24 @@ class SimState(eqx.Module):
     step: Array
 
 
+def _start_alpha(particles: Particles, params: Params, physics: Physics) -> Array | None:
+    """The particles' alpha before the first evaluation: their own, or the switch's start
+    value where they have none (None without a per-particle switch)."""
+    if not physics.alpha_switch:
+        return None
+    if particles.alpha is not None:
+        return particles.alpha
+    start = params.alpha_min if physics.viscosity_switch == "cd10" else params.alpha
+    return jnp.full_like(particles.internal_energy, 1.0) * start
+
+
 def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics: Physics,
               search: NeighborSearch, time: float | Array = 0.0) -> SimState:
     """DRIFT1(0) and the first CALCFORCE: ``v_pred = v, e_pred = e``. With the mm97 switch,
     particles without an alpha start at the switch's ceiling ``params.alpha``; with cd10 at
     its floor ``params.alpha_min`` (raised at once where the first evaluation sees a
     converging flow)."""
-    alpha = particles.alpha
-    if physics.alpha_switch:
-        if alpha is None:
-            start = params.alpha_min if physics.viscosity_switch == "cd10" else params.alpha
-            alpha = jnp.full_like(particles.internal_energy, 1.0) * start
-    else:
-        alpha = None
+    alpha = _start_alpha(particles, params, physics)
     d = _calcforce(particles.position, particles.velocity, particles.internal_energy,
                    particles.mass, particles.smoothing_length, nbrs, params, physics, search,
                    alpha, None)
@@ -98,6 +107,31 @@ def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics:
                   particles.mass, d.smoothing_length, alpha)
     dtype = particles.position.dtype
     return SimState(p, d, jnp.asarray(time, dtype), jnp.asarray(0, jnp.int32))
+
+
+def blank_state(particles: Particles, params: Params, physics: Physics) -> SimState:
+    """The state before the first CALCFORCE: :func:`bootstrap`'s particles (alpha set as
+    there) with zero derivatives, at time 0 and step 0. A chunk run with ``boot``
+    (:func:`make_chunk`) turns it into :func:`bootstrap`'s state with the chunk's own step
+    of length zero, so the driver compiles no bootstrap program of its own. The leaves have
+    the shapes and dtypes of :func:`bootstrap`'s (a test holds them to it), so the chunk
+    compiled for this state runs the states it returns."""
+    p = particles
+    alpha = _start_alpha(p, params, physics)
+    dtype = p.position.dtype
+    zeros = device_array(np.zeros(p.internal_energy.shape, dtype))  # no program compiled
+    scalar = device_array(0, dtype)
+    count = device_array(0, np.int32)
+    mm97 = physics.viscosity_switch in ("mm97", "mm97_balsara")
+    d = Derivatives(accel=device_array(np.zeros(p.position.shape, dtype)), dedt=zeros,
+                    density=zeros, pressure=zeros, sound_speed=zeros,
+                    smoothing_length=p.smoothing_length, omega=zeros, dt=scalar,
+                    dt_limiter=device_array(0, jax.dtypes.canonicalize_dtype(int)),
+                    h_residual=scalar,
+                    overflow=count, dalpha_dt=zeros if mm97 else None,
+                    alpha_loc=zeros if physics.viscosity_switch == "cd10" else None)
+    p = Particles(p.position, p.velocity, p.internal_energy, p.mass, p.smoothing_length, alpha)
+    return SimState(p, d, scalar, count)
 
 
 def _bounded_alpha(alpha: Array) -> Array:
@@ -432,13 +466,27 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
     update and CALCFORCE at the state itself give the same density, pressure and h as
     :func:`observe`, and the program holds one copy of the list build instead of two (the
     build is the largest part of its compile time).
+
+    ``boot`` (a traced flag; leave it out to compile without it) makes the chunk's first
+    pass the step of length zero from a :func:`blank_state`, which gives
+    :func:`bootstrap`'s state (time and step stay, the status bits are those of that first
+    force evaluation, and the state is kept whatever they say). Call it with ``t_end`` at
+    the state's time, so that no step follows; the observing pass is skipped (``observed``
+    is then blank, its bits 0).
     """
     body = make_chunk_body(physics, search, fixed_dt)
 
-    def chunk(state, nbrs, params, t_end, dt_min):
-        flags = jnp.arange(n_steps + (1 if with_observe else 0)) == n_steps
-        out, _ = jax.lax.scan(lambda c, f: (body(c, f, params, t_end, dt_min), None),
-                              chunk_start(state, nbrs), flags)
+    def chunk(state, nbrs, params, t_end, dt_min, boot=False):
+        length = n_steps + (1 if with_observe else 0)
+        observing = jnp.arange(length) == n_steps
+        if boot is False:  # compiled without the boot flag: no trace of it in the program
+            out, _ = jax.lax.scan(lambda c, f: (body(c, f, params, t_end, dt_min), None),
+                                  chunk_start(state, nbrs), observing)
+        else:
+            flags = (observing & ~boot, (jnp.arange(length) == 0) & boot)
+            out, _ = jax.lax.scan(
+                lambda c, f: (body(c, f[0], params, t_end, dt_min, f[1]), None),
+                chunk_start(state, nbrs), flags)
         return out[:6] + ((out[6] if with_observe else None),)
 
     return chunk
@@ -446,22 +494,28 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
 
 def make_chunk_body(physics: Physics, search: NeighborSearch,
                     fixed_dt: float | None = None) -> Callable:
-    """``body(carry, observing, params, t_end, dt_min) -> carry``: one checked step of
-    :func:`make_chunk` (``observing``: the step of length zero at its end), from the carry
-    of :func:`chunk_start`."""
+    """``body(carry, observing, params, t_end, dt_min, booting=False) -> carry``: one
+    checked step of :func:`make_chunk` (``observing``: the step of length zero at its end;
+    ``booting``: the step of length zero that turns a :func:`blank_state` into
+    :func:`bootstrap`'s state), from the carry of :func:`chunk_start`."""
     step = make_step(physics, search, fixed_dt)
 
-    def body(carry, observing, params, t_end, dt_min):
+    def body(carry, observing, params, t_end, dt_min, booting=False):
         s, nb, status, bad_step, bad_particle, detail, seen = carry
         s = snap_time(s, t_end, fixed_dt)
-        active = (s.time < t_end) & (status == 0) & ~observing
+        still = observing if booting is False else observing | booting  # length zero
+        active = (s.time < t_end) & (status == 0) & ~still
         s_new, nb_new = jax.lax.cond(
-            active | observing,
-            lambda: step(s, nb, params, t_end, jnp.where(observing, 0.0, 1.0)),
+            active | still,
+            lambda: step(s, nb, params, t_end, jnp.where(still, 0.0, 1.0)),
             lambda: (s, nb))
+        if booting is not False:  # the bootstrap is no step: the count stays
+            s_new = eqx.tree_at(lambda x: x.step, s_new,
+                                jnp.where(booting, s.step, s_new.step))
+            active = active | booting
         code, particle, bits = status_of(s_new, nb_new, search, physics, dt_min)
         code = jnp.where(active, code, 0)
-        keep = (code == 0) & ~observing
+        keep = ((code == 0) if booting is False else (code == 0) | booting) & ~observing
         first = (code != 0) & (status == 0)
         seen = _observed(observing, s_new, nb_new, seen)
         return (_tree_where(keep, s_new, s), _tree_where(keep, nb_new, nb),
@@ -507,16 +561,22 @@ def make_dispatched_chunk(compiled_body: Callable, n_steps: int,
     """:func:`make_chunk`'s chunk (the same returns) as ``n_steps`` calls of a compiled
     :func:`make_chunk_body` from the host (plus the observing step), the carry staying on
     the device: the calls queue asynchronously and nothing waits until the results are
-    read. ``compiled_body(carry, observing, params, t_end, dt_min)``."""
+    read. ``compiled_body(carry, observing, params, t_end, dt_min)``, or with a booting
+    flag after these where the chunk is called with ``boot`` (``True`` or ``False``): the
+    call with ``boot=True`` is the one booting step of :func:`make_chunk`."""
     start = jax.jit(chunk_start)
+    no, yes = device_array(False), device_array(True)
 
-    def chunk(state, nbrs, params, t_end, dt_min):
+    def chunk(state, nbrs, params, t_end, dt_min, boot=None):
         carry = start(state, nbrs)
-        step, observing = jnp.asarray(False), jnp.asarray(True)
+        if boot:
+            carry = compiled_body(carry, no, params, t_end, dt_min, yes)
+            return carry[:6] + ((carry[6] if with_observe else None),)
+        flag = () if boot is None else (no,)
         for _ in range(n_steps):
-            carry = compiled_body(carry, step, params, t_end, dt_min)
+            carry = compiled_body(carry, no, params, t_end, dt_min, *flag)
         if with_observe:
-            carry = compiled_body(carry, observing, params, t_end, dt_min)
+            carry = compiled_body(carry, yes, params, t_end, dt_min, *flag)
         return carry[:6] + ((carry[6] if with_observe else None),)
 
     return chunk
@@ -525,23 +585,36 @@ def make_dispatched_chunk(compiled_body: Callable, n_steps: int,
 def compile_chunk(physics: Physics, search: NeighborSearch, n_steps: int, state: SimState,
                   nbrs: NeighborList, params: Params, t_end: Array, dt_min: Array,
                   fixed_dt: float | None = None, with_observe: bool = True,
-                  dispatch: bool | None = None) -> Callable:
+                  dispatch: bool | None = None, boot: bool = False) -> Callable:
     """The chunk of :func:`make_chunk` compiled for these arguments' shapes, as the driver
     runs it: one compiled loop, or with ``dispatch`` (default :func:`dispatch_steps`) one
     compiled step called ``n_steps`` times from the host (:func:`make_dispatched_chunk`;
     the same results, bit for bit on the 32^3 box). Call it as ``chunk(state, nbrs,
-    params, t_end, dt_min)``."""
+    params, t_end, dt_min)``; compiled with ``boot``, also as ``chunk(blank, nbrs, params,
+    t0, dt_min, boot=True)`` from a :func:`blank_state` at time ``t0``, which returns
+    :func:`bootstrap`'s state (:func:`make_chunk`) with no program of its own."""
     if dispatch is None:
         dispatch = dispatch_steps(search, int(nbrs.idx.shape[0]))
+    flag = (device_array(False),) if boot else ()
     if dispatch:
         body = programs.compiled(
             "chunk_body", make_chunk_body(physics, search, fixed_dt),
             (jax.eval_shape(chunk_start, state, nbrs), jnp.asarray(False), params, t_end,
-             dt_min), (physics, search, fixed_dt))
-        return make_dispatched_chunk(body, n_steps, with_observe)
-    return programs.compiled(
+             dt_min) + flag, (physics, search, fixed_dt, boot))
+        chunk = make_dispatched_chunk(body, n_steps, with_observe)
+        return partial(chunk, boot=False) if boot else chunk
+    program = programs.compiled(
         "chunk", make_chunk(physics, search, n_steps, fixed_dt, with_observe),
-        (state, nbrs, params, t_end, dt_min), (physics, search, n_steps, fixed_dt, with_observe))
+        (state, nbrs, params, t_end, dt_min) + flag,
+        (physics, search, n_steps, fixed_dt, with_observe, boot))
+    if not boot:
+        return program
+    no, yes = device_array(False), device_array(True)
+
+    def chunk(state, nbrs, params, t_end, dt_min, boot=False):
+        return program(state, nbrs, params, t_end, dt_min, yes if boot else no)
+
+    return chunk
 
 
 RECOVERABLE = NEIGHBOR_OVERFLOW | H_BEYOND_LIST | H_NOT_CONVERGED

@@ -81,6 +81,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._host import device_array
 from ._jaxmd import partition, space  # noqa: F401  (space re-exported for users)
 from .boundary import make_displacement, make_shift
 from .state import Physics
@@ -1196,12 +1197,12 @@ def allocate(physics: Physics, position: Array, h: Array,
     lists = [_host_list(search, a, b, n) for a, b in pairs]
     idx, extra_rows, extra_idx, counts = lists[0]
     n_large = int(np.sum(reaches[0] > grid.cell_size)) if grid is not None else 0
-    nbrs = NeighborList(idx=jnp.asarray(idx), extra_rows=jnp.asarray(extra_rows),
-                        extra_idx=jnp.asarray(extra_idx), counts=jnp.asarray(counts),
-                        n_large=jnp.asarray(n_large, jnp.int32), position=pos_j, h=h_j,
-                        margin=jnp.full(n, margin, pos_j.dtype),
-                        base_margin=jnp.asarray(margin, pos_j.dtype), h_last=h_j,
-                        overflow=jnp.asarray(0, jnp.int32), builds=jnp.asarray(1, jnp.int32))
+    nbrs = NeighborList(idx=device_array(idx), extra_rows=device_array(extra_rows),
+                        extra_idx=device_array(extra_idx), counts=device_array(counts),
+                        n_large=device_array(n_large, np.int32), position=pos_j, h=h_j,
+                        margin=device_array(np.full(n, margin, pos_j.dtype)),
+                        base_margin=device_array(margin, pos_j.dtype), h_last=h_j,
+                        overflow=device_array(0, np.int32), builds=device_array(1, np.int32))
     ghosts = count_ghost_rows(search, nbrs)
     if ghosts:
         for (p, q), (i2, r2, x2, _) in zip(states[1:], lists[1:], strict=True):

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._host import device_array
 from .boundary import check_positions, normalize_boundary
 
 FORMULATIONS = ("gradh", "averaged")
@@ -93,8 +94,8 @@ class Params(eqx.Module):
     def create(alpha: float = 1.0, beta: float = 2.0, gamma: float = 5.0 / 3.0,
                alpha_u: float = 1.0, alpha_min: float = 0.1, sigma: float = 0.1,
                dtype=jnp.float64) -> Params:
-        return Params(*(jnp.asarray(x, dtype) for x in (alpha, beta, gamma, alpha_u,
-                                                         alpha_min, sigma)))
+        return Params(*(device_array(x, dtype) for x in (alpha, beta, gamma, alpha_u,
+                                                          alpha_min, sigma)))
 
     def astype(self, dtype) -> Params:
         return Params(*(jnp.asarray(getattr(self, k), dtype) for k in PARAM_NAMES))

@@ -47,3 +47,20 @@ def open_lattice(n: int = 24):
     inner = np.all(np.abs(pos - 0.5) < 0.5 - 3.0 * dx, axis=1)
     m, h, e = np.full(len(pos), dx * dx), np.full(len(pos), 1.2 * dx), np.full(len(pos), 1.5)
     return pos, inner, m, h, e
+
+
+def converging_flow(n: int = 16, **physics_options):
+    """A 2-D periodic lattice whose x-velocity converges on x = 0: neighbours pile up, and a
+    viscosity switch sees compression from the first evaluation. ``(particles, physics)``."""
+    import jax.numpy as jnp
+
+    dx = 1.0 / n
+    ax = (np.arange(n) + 0.5) * dx
+    pos = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
+    v = np.zeros_like(pos)
+    v[:, 0] = -0.6 * np.sin(2 * np.pi * pos[:, 0])
+    count = pos.shape[0]
+    physics = jaxsph.Physics(dim=2, box=(1.0, 1.0), **physics_options)
+    p = jaxsph.Particles(jnp.asarray(pos), jnp.asarray(v), jnp.full(count, 1.5),
+                         jnp.full(count, dx * dx), jnp.full(count, 1.2 * dx))
+    return p, physics

@@ -70,8 +70,8 @@ def test_slot_reduce_under_vmap(terms):
 
 
 def test_a_run_traces_calcforce_once(monkeypatch):
-    """The bootstrap and the chunk's step call one jitted CALCFORCE with the same
-    signature, so a run traces it once (each trace runs the density pass once)."""
+    """The chunk's step (which also takes the bootstrap, as a step of length zero) calls
+    one jitted CALCFORCE, so a run traces it once (each trace runs the density pass once)."""
     from jaxsph.physics import forces
 
     traced = []

@@ -5,23 +5,14 @@ from dataclasses import replace
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import converging_flow
 
 import jaxsph
 from jaxsph.integrate import NEIGHBOR_OVERFLOW
 
 
 def _converging_flow(n=16):
-    """A 2-D lattice whose x-velocity converges on x = 0 (periodic): neighbours pile up."""
-    dx = 1.0 / n
-    ax = (np.arange(n) + 0.5) * dx
-    pos = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
-    v = np.zeros_like(pos)
-    v[:, 0] = -0.6 * np.sin(2 * np.pi * pos[:, 0])
-    count = pos.shape[0]
-    physics = jaxsph.Physics(dim=2, box=(1.0, 1.0))
-    p = jaxsph.Particles(jnp.asarray(pos), jnp.asarray(v), jnp.full(count, 1.5),
-                         jnp.full(count, dx * dx), jnp.full(count, 1.2 * dx))
-    return p, physics
+    return converging_flow(n)
 
 
 def _assert_same_final(a, b):

@@ -31,7 +31,7 @@ def test_a_second_run_loads_its_programs_and_ends_bit_for_bit_the_same(kept):
     made = first.summary["programs"]["compiled"]
     assert first.summary["programs"]["loaded"] == 0
     names = sorted(p.name.split("-")[0] for p in kept.iterdir())
-    assert len(names) == made and set(names) == {"bootstrap", "chunk", "converge_h"}
+    assert len(names) == made and set(names) == {"chunk", "converge_h"}
     programs.clear_memory()  # as a new process: only the files remain
     second = jaxsph.run("sod", n=120, t_end=0.02)
     assert second.summary["programs"] == {"loaded": made, "compiled": 0}
@@ -41,7 +41,7 @@ def test_a_second_run_loads_its_programs_and_ends_bit_for_bit_the_same(kept):
     # another resolution is another program: compiled, not loaded
     programs.clear_memory()
     other = jaxsph.run("sod", n=100, t_end=0.02)
-    assert other.summary["programs"]["compiled"] >= 3
+    assert other.summary["programs"]["compiled"] >= 2
 
 
 def _key(fn_statics, x):
@@ -227,3 +227,41 @@ def test_the_directory_is_pruned_least_recently_used_first(kept):
     size = sum(p.stat().st_size for p in files)
     programs._prune(kept, limit=size - 1)
     assert sorted(p.name.split("-")[0] for p in kept.iterdir()) == ["p1", "p2"]
+
+
+_LOWERINGS = """
+import json, jax, jaxsph
+from jaxsph import cache
+cache.enable_compilation_cache(keep_programs=True)
+lowered = []
+def listen(event, duration, **kw):
+    if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+        lowered.append(kw.get("fun_name"))
+jax.monitoring.register_event_duration_secs_listener(listen)
+res = jaxsph.run("sod", n=120, t_end=0.02)
+print(json.dumps({"lowered": lowered, "programs": res.summary["programs"]}))
+"""
+
+
+@pytest.mark.slow
+def test_a_warm_process_lowers_no_program(tmp_path):
+    """A second process of the same run loads its programs and lowers nothing: the set-up's
+    host arrays reach the device without eager programs (``jaxsph._host``), the bootstrap
+    is the chunk's, and the lattice sum is kept like the run's programs (each lowering
+    cost about 17 ms of a warm run, about 20 of them before)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "JAXSPH_COMPILE_CACHE"}
+    env["XDG_CACHE_HOME"] = str(tmp_path)
+    runs = [json.loads(subprocess.run([sys.executable, "-c", _LOWERINGS], env=env,
+                                      check=True, capture_output=True,
+                                      text=True).stdout.splitlines()[-1])
+            for _ in range(2)]
+    first, second = runs
+    kinds = {name.split("_")[1] for name in first["lowered"] if "jaxsph_" in name}
+    assert kinds >= {"chunk", "converge", "lattice"}  # the listener hears the lowerings
+    assert second["lowered"] == []
+    assert second["programs"] == {"loaded": first["programs"]["compiled"], "compiled": 0}

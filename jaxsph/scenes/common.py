@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from .._host import device_array
 from ..metrics import profile_of
 from ..state import Particles
 
@@ -19,11 +19,11 @@ def particles(position_box: np.ndarray, velocity: np.ndarray, energy: np.ndarray
               mass: np.ndarray, h: np.ndarray) -> Particles:
     """A :class:`Particles` from numpy arrays (box-frame positions)."""
     n = position_box.shape[0]
-    return Particles(position=jnp.asarray(position_box, jnp.float64),
-                     velocity=jnp.asarray(np.broadcast_to(velocity, position_box.shape)),
-                     internal_energy=jnp.asarray(np.broadcast_to(energy, (n,))),
-                     mass=jnp.asarray(np.broadcast_to(mass, (n,))),
-                     smoothing_length=jnp.asarray(np.broadcast_to(h, (n,))))
+    return Particles(position=device_array(position_box, np.float64),
+                     velocity=device_array(np.broadcast_to(velocity, position_box.shape)),
+                     internal_energy=device_array(np.broadcast_to(energy, (n,))),
+                     mass=device_array(np.broadcast_to(mass, (n,))),
+                     smoothing_length=device_array(np.broadcast_to(h, (n,))))
 
 
 def radial_bins(r: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarray:

@@ -24,9 +24,9 @@ Initial conditions: a lattice (``ic="lattice"``) or a relaxed glass (``ic="glass
 from __future__ import annotations
 
 import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 
+from .._host import device_array
 from ..reference.sedov import sedov_profiles, shock_radius
 from ..state import Params, Physics
 from .base import Scene, SceneSpec, lattice_density_factor, register
@@ -103,7 +103,7 @@ def build_sedov(dim: int = 2, n: int = 64, energy: float = 1.0, rho0: float = 1.
 
 def _energy(e0: float, per_unit: np.ndarray):
     """The blast energy as a fittable quantity: ``e = e0 + energy * (deposit per unit)``."""
-    per_unit = jnp.asarray(per_unit)
+    per_unit = device_array(per_unit)
 
     def set_energy(particles, energy):
         e = e0 + energy * per_unit.astype(particles.internal_energy.dtype)

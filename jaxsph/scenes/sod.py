@@ -33,6 +33,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._host import device_array
 from ..reference.riemann import RiemannState
 from ..reference.tube import VACUUM, Interface, TubeReference, mirror
 from ..state import Params, Particles, Physics
@@ -133,11 +134,11 @@ def build_sod(n: int = 720, rho_left: float = 1.0, v_left: float = 0.0, p_left: 
     x = np.concatenate(xs)
     origin = (-0.5,)
     particles = Particles(
-        position=jnp.asarray((x - origin[0])[:, None]),
-        velocity=jnp.asarray(np.concatenate(vs)[:, None]),
-        internal_energy=jnp.asarray(np.concatenate(es)),
-        mass=jnp.asarray(np.concatenate(ms)),
-        smoothing_length=jnp.asarray(np.concatenate(hs)),
+        position=device_array((x - origin[0])[:, None]),
+        velocity=device_array(np.concatenate(vs)[:, None]),
+        internal_energy=device_array(np.concatenate(es)),
+        mass=device_array(np.concatenate(ms)),
+        smoothing_length=device_array(np.concatenate(hs)),
     )
     mass = np.concatenate(ms)
     initial = _pressures(np.concatenate(left_side), left, right, gamma)
@@ -163,7 +164,7 @@ def _pressures(is_left: np.ndarray, left: RiemannState, right: RiemannState,
     for name, st, side in (("p_left", left, is_left), ("p_right", right, ~is_left)):
         if st is VACUUM or st.p == 0:
             continue
-        mask = jnp.asarray(side)
+        mask = device_array(side)
 
         def set_pressure(particles, p, mask=mask, rho=st.rho):
             e = jnp.where(mask, p / ((gamma - 1.0) * rho), particles.internal_energy)

@@ -8,9 +8,9 @@ the sound speed, fixed ``seed``), which the benchmarks use to exercise rebuilds.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from .._host import device_array
 from ..state import Params, Particles, Physics
 from .base import Scene, SceneSpec, lattice_density_factor, register
 
@@ -46,11 +46,12 @@ def build_uniform(dim: int = 3, n: int = 16, rho: float = 1.0, p: float = 1.0,
         v = np.random.default_rng(seed).normal(0.0, velocity_noise * c, grid.shape)
         v -= v.mean(axis=0, keepdims=True)
     particles = Particles(
-        position=jnp.asarray(grid),
-        velocity=jnp.asarray(v),
-        internal_energy=jnp.full(count, e),
-        mass=jnp.full(count, rho * dx**dim / lattice_density_factor(physics)),
-        smoothing_length=jnp.full(count, physics.eta_h * dx),
+        position=device_array(grid),
+        velocity=device_array(v),
+        internal_energy=device_array(np.full(count, e, np.float64)),
+        mass=device_array(np.full(count, rho * dx**dim / lattice_density_factor(physics),
+                                  np.float64)),
+        smoothing_length=device_array(np.full(count, physics.eta_h * dx, np.float64)),
     )
 
     def reference(xp: np.ndarray, t: float) -> dict:
