@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from . import driver
+from . import driver, programs
 from .driver import RunStats, SimulationError
 from .integrate import SimState
 from .io.hdf5 import FrameWriter, write_snapshot
@@ -213,6 +213,7 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
         SimulationError: the run could not go on; ``last_good.h5`` is written to ``out``.
     """
     t_start = _time.perf_counter()
+    counts = dict(programs.COUNTS)  # the scene's programs (its lattice sum) count too
     if precision not in ("f64", "f32"):
         raise ValueError(f"precision must be 'f64' or 'f32', got {precision!r}")
     run_kw, overrides = _split_options(dict(overrides))
@@ -284,6 +285,8 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
         if writer is not None:
             frames_h5.close()
     wall = {"total_s": _time.perf_counter() - t_start} | (timings or {})
+    result.stats.programs_loaded = programs.COUNTS["loaded"] - counts["loaded"]
+    result.stats.programs_compiled = programs.COUNTS["compiled"] - counts["compiled"]
     scene = replace(scene, physics=result.physics)  # as run (h_iterations may have grown)
     summary = summarize(scene, result.frames, result.stats, precision, wall,
                         streamed if writer is not None else None)

@@ -509,9 +509,8 @@ def make_chunk_body(physics: Physics, search: NeighborSearch,
             active | still,
             lambda: step(s, nb, params, t_end, jnp.where(still, 0.0, 1.0)),
             lambda: (s, nb))
-        if booting is not False:  # the bootstrap is no step: the count stays
-            s_new = eqx.tree_at(lambda x: x.step, s_new,
-                                jnp.where(booting, s.step, s_new.step))
+        if booting is not False:
+            s_new = _booted(s, s_new, booting, physics)
             active = active | booting
         code, particle, bits = status_of(s_new, nb_new, search, physics, dt_min)
         code = jnp.where(active, code, 0)
@@ -524,6 +523,22 @@ def make_chunk_body(physics: Physics, search: NeighborSearch,
                 jnp.where(first, bits, detail), seen)
 
     return body
+
+
+def _booted(s: SimState, s_new: SimState, booting, physics: Physics) -> SimState:
+    """The booting pass's result as :func:`bootstrap` gives it: the bootstrap is no step,
+    so the count stays, and it moves nothing: r, v and e (and an mm97 alpha) stay the
+    blank state's, where the step of length zero would add ``0 * force`` (NaN where the
+    first force is infinite). h and the derivatives are the evaluation's, and cd10's alpha
+    its jump up (the step's exact decay over a zero step)."""
+    p, q = s.particles, s_new.particles
+    hold = partial(jnp.where, booting)
+    alpha = q.alpha if p.alpha is None or physics.viscosity_switch == "cd10" else hold(
+        p.alpha, q.alpha)
+    particles = Particles(hold(p.position, q.position), hold(p.velocity, q.velocity),
+                          hold(p.internal_energy, q.internal_energy), q.mass,
+                          q.smoothing_length, alpha)
+    return SimState(particles, s_new.derivs, s_new.time, hold(s.step, s_new.step))
 
 
 def chunk_start(state: SimState, nbrs: NeighborList) -> tuple:

@@ -27,12 +27,16 @@ def _final(res):
 
 
 def test_a_second_run_loads_its_programs_and_ends_bit_for_bit_the_same(kept):
+    from jaxsph.scenes import base
+
+    base._lattice_density_factor.cache_clear()  # as a new process: the scene's sum too
     first = jaxsph.run("sod", n=120, t_end=0.02)
     made = first.summary["programs"]["compiled"]
     assert first.summary["programs"]["loaded"] == 0
     names = sorted(p.name.split("-")[0] for p in kept.iterdir())
-    assert len(names) == made and set(names) == {"chunk", "converge_h"}
+    assert len(names) == made and set(names) == {"chunk", "converge_h", "lattice_sum"}
     programs.clear_memory()  # as a new process: only the files remain
+    base._lattice_density_factor.cache_clear()
     second = jaxsph.run("sod", n=120, t_end=0.02)
     assert second.summary["programs"] == {"loaded": made, "compiled": 0}
     assert second.stats.steps == first.stats.steps > 0
@@ -116,7 +120,10 @@ def test_the_cache_switch_keeps_programs_beside_the_xla_cache(tmp_path):
 
 @pytest.mark.slow
 def test_an_ensemble_loads_its_programs_too(kept):
+    from jaxsph.scenes import base
+
     def run():
+        base._lattice_density_factor.cache_clear()  # as a new process: the scene's sum too
         before = dict(programs.COUNTS)
         res = jaxsph.ensemble("sod", vary=["alpha=0.5,1.5"], n=100, t_end=0.004)
         return res, {k: programs.COUNTS[k] - before[k] for k in ("loaded", "compiled")}
