@@ -610,12 +610,13 @@ def compile_chunk(physics: Physics, search: NeighborSearch, n_steps: int, state:
     :func:`bootstrap`'s state (:func:`make_chunk`) with no program of its own."""
     if dispatch is None:
         dispatch = dispatch_steps(search, int(nbrs.idx.shape[0]))
-    flag = (device_array(False),) if boot else ()
+    no = device_array(False)
+    flag = (no,) if boot else ()
     if dispatch:
         body = programs.compiled(
             "chunk_body", make_chunk_body(physics, search, fixed_dt),
-            (jax.eval_shape(chunk_start, state, nbrs), jnp.asarray(False), params, t_end,
-             dt_min) + flag, (physics, search, fixed_dt, boot))
+            (jax.eval_shape(chunk_start, state, nbrs), no, params, t_end, dt_min) + flag,
+            (physics, search, fixed_dt, boot))
         chunk = make_dispatched_chunk(body, n_steps, with_observe)
         return partial(chunk, boot=False) if boot else chunk
     program = programs.compiled(
@@ -624,7 +625,7 @@ def compile_chunk(physics: Physics, search: NeighborSearch, n_steps: int, state:
         (physics, search, n_steps, fixed_dt, with_observe, boot))
     if not boot:
         return program
-    no, yes = device_array(False), device_array(True)
+    yes = device_array(True)
 
     def chunk(state, nbrs, params, t_end, dt_min, boot=False):
         return program(state, nbrs, params, t_end, dt_min, yes if boot else no)
