@@ -402,7 +402,9 @@ def _window_candidates(search: NeighborSearch, position: Array) -> tuple[Array, 
     offsets = np.concatenate([np.arange(-W - 1, 0), np.arange(1, W + 2)]).astype(np.int32)
     at = rank[:, None] + jnp.asarray(offsets)[None, :]
     if search.physics.boundary[0][0] == "periodic":
-        cand = order[jnp.mod(at, n)]
+        # at lies in [-W - 1, n + W] and the window is below n: one wrap either way (an
+        # integer remainder here cost 0.6 ms a build at n = 1440, a third of it)
+        cand = order[jnp.where(at < 0, at + n, jnp.where(at >= n, at - n, at))]
     else:
         cand = jnp.where((at >= 0) & (at < n), order[jnp.clip(at, 0, n - 1)], n)
     return cand, np.abs(offsets) == W + 1
@@ -442,6 +444,46 @@ def _kth(running: Array, cand: Array, start: int, width: int, n: int) -> Array:
     C = cand.shape[1]
     got = jnp.take_along_axis(cand, jnp.minimum(at, C - 1), axis=1)
     return jnp.where(at < C, got, n).astype(jnp.int32)
+
+
+# Rows of at most this many candidates (the 1-D window's) are compacted by one sort of
+# their column numbers instead of a running count and a search: the same entries, and a
+# program that compiles faster (measured on Sod's chunk, see :func:`_sorted_columns`).
+SORT_ROWS_UPTO = 64
+
+
+def _sorted_columns(ok: Array) -> Array:
+    """``[R, C]``: each row's columns where ``ok``, in order, then ``C``. Ranks ``start ..
+    start + width - 1`` of :func:`_kth` are its columns ``start .. start + width - 1``.
+
+    For a narrow row (the 1-D window: 42 candidates) this one sort is cheaper to compile
+    than the running count (a reduce-window) and the search (a while loop), and as fast."""
+    C = ok.shape[1]
+    return jnp.sort(jnp.where(ok, jnp.arange(C, dtype=jnp.int32), C), axis=1)
+
+
+def _kth_sorted(cols: Array, cand: Array, start: int, width: int, n: int) -> Array:
+    """:func:`_kth` from :func:`_sorted_columns` ``cols`` of the same rows."""
+    C = cand.shape[1]
+    cols = cols[:, start:start + width]
+    if cols.shape[1] < width:  # fewer candidates than ranks asked for: the rest is empty
+        cols = jnp.pad(cols, ((0, 0), (0, width - cols.shape[1])), constant_values=C)
+    got = jnp.take_along_axis(cand, jnp.minimum(cols, C - 1), axis=1)
+    return jnp.where(cols < C, got, n).astype(jnp.int32)
+
+
+def _indices_where(mask: Array, size: int) -> Array:
+    """``[size]`` the indices where the 1-D ``mask`` is True, in order, then
+    ``mask.shape[0]``: ``jnp.nonzero(mask, size=size, fill_value=n)``, by one sort. The
+    build's few such sets (long rows, large-reach members) compile in a fraction of
+    ``nonzero``'s time (measured alone: 0.05-0.07 s against 0.35-0.49 s, at 1440 to 10^6
+    entries), at a cost in run time that only 10^6 particles notice (31 ms against 11 ms a
+    build, which there takes seconds)."""
+    n = mask.shape[0]
+    key = jnp.where(mask, jnp.arange(n, dtype=jnp.int32), n)
+    if size > n:
+        key = jnp.concatenate([key, jnp.full(size - n, n, jnp.int32)])
+    return jnp.sort(key)[:size]
 
 
 def _transposed(large: Array, ok: Array, cand: Array, offset: Array, n: int, size: int):
@@ -625,7 +667,7 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
             for j, ((cap, s), member) in enumerate(zip(levels, members, strict=True)):
                 members_j = jnp.sum(member)
                 bits = bits | jnp.where(members_j > cap, LARGE_FULL, 0)
-                large = jnp.nonzero(member, size=cap, fill_value=n)[0].astype(jnp.int32)
+                large = _indices_where(member, cap)
                 if s and j == len(members) - 1:
                     too_far = jnp.any((large < n) & (reach[jnp.minimum(large, n - 1)]
                                                      > s * cs))
@@ -651,10 +693,15 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
     # Small rows: their own pairs come first in each row, in candidate order, read off the
     # running count of each row (a gather: much cheaper here than scattering every
     # candidate). Large rows and transposed pairs are few: they are scattered on top.
+    narrow = grid is None and small_rows[1].shape[1] <= SORT_ROWS_UPTO
     if grid is None:
         ok, cand = small_rows
-        running = jnp.cumsum(ok, axis=1, dtype=jnp.int32)
-        idx = _kth(running, cand, 0, K, n)
+        if narrow:
+            cols = _sorted_columns(ok)
+            idx = _kth_sorted(cols, cand, 0, K, n)
+        else:
+            running = jnp.cumsum(ok, axis=1, dtype=jnp.int32)
+            idx = _kth(running, cand, 0, K, n)
     long_rows = counts > K
     bits = bits | jnp.where(jnp.sum(long_rows) > M, EXTRA_FULL, 0)
     if own is not None:  # the large rows' own pairs, already compacted in rank order
@@ -665,9 +712,11 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
         idx = jnp.concatenate([idx, jnp.full((n, 1), n, jnp.int32)], axis=1)
         idx = idx.at[er, jnp.where(ev & (ek < K), ek, K)].set(ec.astype(jnp.int32))[:, :K]
     if M:
-        extra_rows = jnp.nonzero(long_rows, size=M, fill_value=n)[0].astype(jnp.int32)
+        extra_rows = _indices_where(long_rows, M)
         rows_c = jnp.minimum(extra_rows, n - 1)
-        if grid is None:
+        if narrow:
+            extra_idx = _kth_sorted(cols[rows_c], cand[rows_c], K, K2, n)
+        elif grid is None:
             extra_idx = _kth(running[rows_c], cand[rows_c], K, K2, n)
         else:  # the long rows' candidates again (they are few)
             ok_e, cand_e = small_rows(rows_c)

@@ -174,6 +174,74 @@ def test_a_1d_line_is_searched_in_a_window_of_its_x_order():
                  jnp.full(50, 0.05), NeighborSettings(method="window"))
 
 
+def _ranked_reference(ok, cand, start, width, n):
+    """Each row's valid candidates of ranks start .. start + width - 1, then n (numpy)."""
+    out = np.full((ok.shape[0], width), n, np.int64)
+    for r in range(ok.shape[0]):
+        got = cand[r][ok[r]][start:start + width]
+        out[r, :got.size] = got
+    return out
+
+
+@pytest.mark.parametrize("C", [1, 5, 42])
+def test_narrow_rows_are_compacted_by_one_sort(C):
+    """The 1-D window's rows are compacted by sorting their column numbers; the entries are
+    each row's valid candidates in order, at every rank range (past the row's end too), as
+    a plain loop gives them. The index sets of the long rows and the large-reach members
+    are those of ``np.flatnonzero``, cut or padded with n."""
+    from jaxsph.neighbors import _indices_where, _kth_sorted, _sorted_columns
+
+    rng = np.random.default_rng(C)
+    R, n = 300, 1000
+    ok = rng.uniform(0, 1, (R, C)) < 0.4
+    ok[0] = True
+    ok[1] = False
+    cand = rng.integers(0, n, (R, C))
+    cols = jax.jit(_sorted_columns)(jnp.asarray(ok))
+    for start, width in ((0, 8), (8, 16), (0, C), (3, 2 * C + 1)):
+        got = _kth_sorted(cols, jnp.asarray(cand), start, width, n)
+        np.testing.assert_array_equal(np.asarray(got),
+                                      _ranked_reference(ok, cand, start, width, n))
+    for m in (0.01, 0.3, 1.0):
+        mask = rng.uniform(0, 1, n) < m
+        truth = np.flatnonzero(mask)
+        for size in (1, 48, truth.size, n, n + 7):
+            want = np.full(size, n)
+            want[:min(size, truth.size)] = truth[:size]
+            np.testing.assert_array_equal(
+                np.asarray(_indices_where(jnp.asarray(mask), size)), want)
+
+
+@pytest.mark.parametrize("boundary", ["periodic", "open"])
+def test_the_sorted_window_build_equals_the_counted_one(monkeypatch, boundary):
+    """The window build compacted by sorting (narrow rows) and by the running count and
+    search (the wider rows' way) give the same list, entry for entry, long rows included."""
+    import jaxsph.neighbors as nb_mod
+
+    rng = np.random.default_rng(11)
+    n, L = 500, 3.0
+    pos = np.sort(rng.uniform(0, L, n))[:, None]
+    h = 0.01 * rng.uniform(1.0, 1.3, n)
+    h[rng.uniform(0, 1, n) < 0.05] *= 2.0  # long rows: the extra block is used
+    physics = Physics(dim=1, box=(L,), boundary=boundary)
+    search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h))
+    assert search.window and search.extra_rows > 0
+    assert 2 * search.window + 2 <= nb_mod.SORT_ROWS_UPTO
+    moved = jnp.asarray(pos + rng.normal(0, 0.002, pos.shape))
+    if boundary == "periodic":
+        moved = jnp.mod(moved, L)
+    lists = []
+    for upto in (nb_mod.SORT_ROWS_UPTO, 0):
+        monkeypatch.setattr(nb_mod, "SORT_ROWS_UPTO", upto)
+        lists.append(jax.jit(lambda p, q, nb, s=search: s.build(p, q, nb))(
+            moved, jnp.asarray(h), nbrs))
+    sorted_, counted = lists
+    assert int(sorted_.overflow) == 0 and int(jnp.sum(sorted_.extra_rows < n)) > 0
+    for name in ("idx", "extra_rows", "extra_idx", "counts"):
+        np.testing.assert_array_equal(np.asarray(getattr(sorted_, name)),
+                                      np.asarray(getattr(counted, name)), err_msg=name)
+
+
 def test_large_levels_follow_their_members_not_their_capacity():
     """Large rows are searched in batches, as many as a level has members: a level with far
     more room than members, searched over several batches, lists exactly the pairs of a
