@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import programs
+from ._host import device_array
 from .driver import (
     FATAL,
     RunStats,
@@ -36,7 +37,7 @@ from .integrate import (
     NONFINITE,
     RECOVERABLE,
     SimState,
-    bootstrap,
+    blank_state,
     make_ensemble_chunk,
 )
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate
@@ -230,19 +231,44 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     params_b = stack([q.astype(physics.dtype) for q in params])
     place, wrap = _placement(devices)
     dtype = batch.position.dtype
-    def boot(batch, nbrs, params_b, physics, search):
-        fn = jax.vmap(partial(bootstrap, physics=physics, search=search))
-        args = (batch, nbrs, params_b)
-        return programs.compiled("ensemble_bootstrap", fn, args, (physics, search))(*args)
+    alive = np.arange(m) < m_real  # padding members never move
+    compiled: dict = {}
 
-    states = boot(batch, nbrs, params_b, physics, search)
-    bits = int(np.bitwise_or.reduce(np.asarray(states.derivs.overflow)))
-    if bits:
+    def get_chunk(physics, search, nbrs, t_arr):
+        """The ensemble chunk for this list, compiled with the booting flag (so the first
+        force evaluation is its own first pass: no bootstrap program of its own)."""
+        key = (physics, search)
+        if key not in compiled:
+            fn = wrap(make_ensemble_chunk(physics, search, chunk_steps, fixed_dt))
+            t0 = _time.perf_counter()
+            # over several devices the leaves' placement leaves no key: compiled, not kept
+            program = programs.compiled(
+                "ensemble_chunk", fn, (*place(states, nbrs, params_b), t_arr,
+                                       *place(dt_min_arr, device_array(alive))) + (no,),
+                (physics, search, chunk_steps, fixed_dt, len(devices), True))
+            compiled[key] = partial(_with_boot, program, no, yes)
+            stats.compile_s += _time.perf_counter() - t0
+            stats.compiled_chunks += 1
+        return compiled[key]
+
+    no, yes = device_array(False), device_array(True)
+    zero = device_array(0.0, dtype)
+    states = blank_state(batch, params_b, physics)
+    dt_min_arr = device_array(np.zeros(m), dtype)  # dt_min follows from the first step
+    everyone = device_array(np.ones(m, bool))
+    compile_s = stats.compile_s
+    for attempt in range(2):  # the first force evaluation, again with a larger list
+        fn = get_chunk(physics, search, nbrs, zero)
+        booted, booted_nbrs, _, _, _, detail, _ = fn(*place(states, nbrs, params_b), zero,
+                                                     *place(dt_min_arr, everyone), boot=True)
+        bits = int(np.bitwise_or.reduce(np.asarray(detail)))
+        if not bits or attempt:
+            break
         search, nbrs = _allocate_batch(physics, [(batch.position, batch.smoothing_length)],
                                        settings, previous=search, grow=bits, members=m)
-        states = boot(batch, nbrs, params_b, physics, search)
+    states, nbrs = booted, booted_nbrs
     jax.block_until_ready(states)
-    stats.setup_s = _time.perf_counter() - t_setup
+    stats.setup_s = _time.perf_counter() - t_setup - (stats.compile_s - compile_s)
     stats.list_builds = 1
     dts = np.asarray(states.derivs.dt, np.float64)
     first_dt = np.full(m, fixed_dt) if fixed_dt is not None else np.where(
@@ -251,34 +277,18 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
         dt_min_m = 1e-6 * first_dt if fixed_dt is None else np.zeros(m)
     else:
         dt_min_m = np.full(m, float(dt_min))
-    dt_min_arr = jnp.asarray(dt_min_m, dtype)
+    dt_min_arr = device_array(dt_min_m, dtype)
     frames = [[frame_of(_member(states, i))] for i in range(m_real)]
-    alive = np.arange(m) < m_real  # padding members never move
     failures: dict[int, MemberFailure] = {}
-    compiled: dict = {}
     ctx = {"physics": physics, "search": search, "nbrs": nbrs, "grow": 0, "stats": stats,
            "margin": float(np.asarray(nbrs.base_margin)[0]), "max_h_raises": max_h_raises}
 
-    def get_chunk(physics, search, nbrs, t_arr):
-        key = (physics, search)
-        if key not in compiled:
-            fn = wrap(make_ensemble_chunk(physics, search, chunk_steps, fixed_dt))
-            t0 = _time.perf_counter()
-            # over several devices the leaves' placement leaves no key: compiled, not kept
-            compiled[key] = programs.compiled(
-                "ensemble_chunk", fn, (*place(states, nbrs, params_b), t_arr,
-                                       *place(dt_min_arr, jnp.asarray(alive))),
-                (physics, search, chunk_steps, fixed_dt, len(devices)))
-            stats.compile_s += _time.perf_counter() - t0
-            stats.compiled_chunks += 1
-        return compiled[key]
-
-    t_stop = float(jnp.asarray(t_end, dtype))
-    targets = [float(jnp.asarray(t, dtype)) for t in marks if t < t_end] + [t_stop]
+    t_stop = float(np.asarray(t_end, dtype))  # as the run's dtype represents it
+    targets = [float(np.asarray(t, dtype)) for t in marks if t < t_end] + [t_stop]
     retries = 0
     observers: dict = {}
     for target in targets:
-        t_arr = jnp.asarray(target, dtype)
+        t_arr = device_array(target, dtype)
         seen = None
         while True:
             times = np.asarray(states.time)
@@ -298,7 +308,7 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
             fn = get_chunk(physics, search, nbrs, t_arr)
             t0 = _time.perf_counter()
             out = fn(*place(states, nbrs, params_b), t_arr,
-                     *place(dt_min_arr, jnp.asarray(alive)))
+                     *place(dt_min_arr, device_array(alive)))
             new_states, new_nbrs, status, bad_step, bad_particle, detail, seen = out
             status = np.asarray(status).copy()
             stats.run_s += _time.perf_counter() - t0
@@ -408,11 +418,16 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
                        nbrs=jax.tree.map(real, nbrs))
 
 
+def _with_boot(program, no, yes, *args, boot=False):
+    """A chunk compiled with the booting flag, called as one without it (or with ``boot``)."""
+    return program(*args, yes if boot else no)
+
+
 def _placement(devices: list):
     """``(place, wrap)``: put batched arguments on the devices, and wrap a chunk so that
     it runs there. One device: nothing to do. Several: a one-axis mesh ``members``, the
     member axis sharded (``NamedSharding``) and the chunk under ``jax.shard_map``, its
-    ``t_end`` (the fourth argument) replicated."""
+    ``t_end`` (the fourth argument) and the booting flag (the last) replicated."""
     if len(devices) == 1:
         return (lambda *trees: trees), (lambda fn: fn)
     from jax.sharding import Mesh, NamedSharding
@@ -426,7 +441,7 @@ def _placement(devices: list):
 
     def wrap(fn):
         spec = P("members")
-        return jax.shard_map(fn, mesh=mesh, in_specs=(spec, spec, spec, P(), spec, spec),
+        return jax.shard_map(fn, mesh=mesh, in_specs=(spec, spec, spec, P(), spec, spec, P()),
                              out_specs=spec, check_vma=False)
 
     return place, wrap

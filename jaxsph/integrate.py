@@ -115,18 +115,27 @@ def blank_state(particles: Particles, params: Params, physics: Physics) -> SimSt
     (:func:`make_chunk`) turns it into :func:`bootstrap`'s state with the chunk's own step
     of length zero, so the driver compiles no bootstrap program of its own. The leaves have
     the shapes and dtypes of :func:`bootstrap`'s (a test holds them to it), so the chunk
-    compiled for this state runs the states it returns."""
+    compiled for this state runs the states it returns.
+
+    Batched particles and params (a leading member axis: :func:`make_ensemble_chunk`'s)
+    give the batch of blank states, one scalar a member."""
     p = particles
-    alpha = _start_alpha(p, params, physics)
     dtype = p.position.dtype
+    lead = p.internal_energy.shape[:-1]  # () for one state, (m,) for a batch of members
+    if lead and physics.alpha_switch and p.alpha is None:  # each member's own start value
+        start = params.alpha_min if physics.viscosity_switch == "cd10" else params.alpha
+        alpha = device_array(np.asarray(start, dtype)[:, None]
+                             * np.ones(p.internal_energy.shape, dtype))
+    else:
+        alpha = _start_alpha(p, params, physics)
     zeros = device_array(np.zeros(p.internal_energy.shape, dtype))  # no program compiled
-    scalar = device_array(0, dtype)
-    count = device_array(0, np.int32)
+    scalar = device_array(np.zeros(lead, dtype))
+    count = device_array(np.zeros(lead, np.int32))
     mm97 = physics.viscosity_switch in ("mm97", "mm97_balsara")
     d = Derivatives(accel=device_array(np.zeros(p.position.shape, dtype)), dedt=zeros,
                     density=zeros, pressure=zeros, sound_speed=zeros,
                     smoothing_length=p.smoothing_length, omega=zeros, dt=scalar,
-                    dt_limiter=device_array(0, jax.dtypes.canonicalize_dtype(int)),
+                    dt_limiter=device_array(np.zeros(lead, jax.dtypes.canonicalize_dtype(int))),
                     h_residual=scalar,
                     overflow=count, dalpha_dt=zeros if mm97 else None,
                     alpha_loc=zeros if physics.viscosity_switch == "cd10" else None)
@@ -647,23 +656,36 @@ def make_ensemble_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
     others go on; members with ``alive`` false (failed for good earlier) never move. A
     recoverable bit (:data:`RECOVERABLE`) in any member stops the whole batch, since the
     host then re-runs the chunk from its start for every member with a larger list.
+
+    ``boot`` (a traced flag; leave it out to compile without it) makes the first pass the
+    step of length zero from a batch of :func:`blank_state`, as in :func:`make_chunk`: every
+    member gets :func:`bootstrap`'s state (call it with ``t_end`` at the states' time, so
+    that no step follows); ``status`` and ``detail`` are then those of the first force
+    evaluation, every member's.
     """
     step = make_ensemble_step(physics, search, fixed_dt)
     member_status = jax.vmap(lambda s, nb, dt_min: status_of(s, nb, search, physics, dt_min))
 
-    def chunk(states, nbrs, params, t_end, dt_min, alive):
-        def body(carry, observing):
+    def chunk(states, nbrs, params, t_end, dt_min, alive, boot=False):
+        def body(carry, flags):
+            observing, booting = flags if boot is not False else (flags, False)
             s, nb, status, bad_step, bad_particle, detail, seen = carry
             s = jax.vmap(snap_time, in_axes=(0, None, None))(s, t_end, fixed_dt)
-            active = (s.time < t_end) & (status == 0) & alive & ~observing
+            still = observing if booting is False else observing | booting  # length zero
+            active = (s.time < t_end) & (status == 0) & alive & ~still
             halted = jnp.any((status & RECOVERABLE) != 0)
-            go = (jnp.any(active) & ~halted) | observing
+            go = (jnp.any(active) & ~halted) | still
             s_new, nb_new = jax.lax.cond(
-                go, lambda: step(s, nb, params, t_end, jnp.where(observing, 0.0, 1.0)),
+                go, lambda: step(s, nb, params, t_end, jnp.where(still, 0.0, 1.0)),
                 lambda: (s, nb))
+            if booting is not False:
+                s_new = jax.vmap(lambda a, b: _booted(a, b, booting, physics))(s, s_new)
+                active = active | booting
             code, particle, bits = member_status(s_new, nb_new, dt_min)
             code = jnp.where(active & go, code, 0)
             keep = (code == 0) & active & go
+            if booting is not False:
+                keep = keep | booting
             first = (code != 0) & (status == 0)
             seen = _observed(observing, s_new, nb_new, seen)
             return (_member_where(keep, s_new, s), _member_where(keep, nb_new, nb),
@@ -676,7 +698,9 @@ def make_ensemble_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
         zero = jnp.zeros((m,), jnp.int32)
         blank = {k: jnp.zeros_like(states.particles.smoothing_length) for k in OBSERVED}
         init = (states, nbrs, zero, minus, minus, zero, (blank, zero))
-        flags = jnp.arange(n_steps + 1) == n_steps
+        observing = jnp.arange(n_steps + 1) == n_steps
+        flags = observing if boot is False else (
+            observing & ~boot, (jnp.arange(n_steps + 1) == 0) & boot)
         out, _ = jax.lax.scan(body, init, flags)
         return out
 

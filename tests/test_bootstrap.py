@@ -117,3 +117,44 @@ def test_a_first_evaluation_that_always_overflows_stops_with_the_cause(monkeypat
         programs.clear_memory()
     assert err.value.cause == "neighbors" and err.value.step == 0
     assert int(err.value.last_good.step) == 0
+
+
+@pytest.mark.parametrize("switch", [None, "mm97", "cd10"])
+def test_a_booting_ensemble_chunk_gives_each_members_bootstrap_bit_for_bit(switch):
+    """The ensemble's first force evaluation is its chunk's own pass too (no
+    ``ensemble_bootstrap`` program): from the batch of blank states (each member's own
+    alpha to start from) it gives the vmapped bootstrap's states, and then steps as the
+    chunk compiled without the flag does."""
+    from jaxsph.batch import batch_lists, ensemble_neighbors, stack
+    from jaxsph.integrate import make_ensemble_chunk
+
+    p, physics = converging_flow(12, viscosity_switch=switch)
+    slower = jaxsph.Particles(p.position, 0.5 * p.velocity, p.internal_energy, p.mass,
+                              p.smoothing_length, p.alpha)
+    params = [jaxsph.Params.create(alpha=a, alpha_min=m) for a, m in ((0.5, 0.05), (1.5, 0.2))]
+    batch, search, nbrs = batch_lists([p, slower], params, physics,
+                                      ensemble_neighbors(physics.dim))
+    params_b = stack([q.astype(physics.dtype) for q in params])
+    want = jax.vmap(lambda a, b, c: bootstrap(a, b, c, physics, search))(batch, nbrs,
+                                                                         params_b)
+    blank = blank_state(batch, params_b, physics)
+    assert jax.tree.structure(blank) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(blank), jax.tree.leaves(want), strict=True):
+        assert (a.shape, a.dtype, a.weak_type) == (b.shape, b.dtype, b.weak_type)
+    if switch is not None:  # each member starts from its own params
+        start = [float(np.asarray(blank.particles.alpha)[i, 0]) for i in (0, 1)]
+        assert start == ([0.05, 0.2] if switch == "cd10" else [0.5, 1.5])
+    chunk = jax.jit(make_ensemble_chunk(physics, search, 3))
+    zero, zeros, alive = jnp.asarray(0.0), jnp.zeros(2), jnp.ones(2, bool)
+    states, nb, status, *_ = chunk(blank, nbrs, params_b, zero, zeros, alive,
+                                   jnp.asarray(True))
+    assert np.all(np.asarray(status) == 0) and np.all(np.asarray(states.step) == 0)
+    for a, b in zip(jax.tree.leaves(states), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    t_end, dt_min = jnp.asarray(1.0), jnp.full(2, 1e-12)
+    a = chunk(states, nb, params_b, t_end, dt_min, alive, jnp.asarray(False))
+    b = jax.jit(make_ensemble_chunk(physics, search, 3))(want, nbrs, params_b, t_end,
+                                                          dt_min, alive)
+    assert np.all(np.asarray(a[0].step) > 0)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -130,8 +130,8 @@ def test_an_ensemble_loads_its_programs_too(kept):
 
     first, made = run()
     assert made["loaded"] == 0 and made["compiled"] >= 2
-    assert {"ensemble_bootstrap", "ensemble_chunk"} <= {
-        p.name.split("-")[0] for p in kept.iterdir()}
+    names = {p.name.split("-")[0] for p in kept.iterdir()}
+    assert "ensemble_chunk" in names and not any("bootstrap" in n for n in names)
     programs.clear_memory()
     second, again = run()
     assert again == {"loaded": made["compiled"], "compiled": 0}
