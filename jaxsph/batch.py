@@ -39,6 +39,7 @@ from .integrate import (
     SimState,
     blank_state,
     make_ensemble_chunk,
+    with_boot_flag,
 )
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate
 from .state import Params, Particles, Physics
@@ -244,14 +245,14 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
             # over several devices the leaves' placement leaves no key: compiled, not kept
             program = programs.compiled(
                 "ensemble_chunk", fn, (*place(states, nbrs, params_b), t_arr,
-                                       *place(dt_min_arr, device_array(alive))) + (no,),
+                                       *place(dt_min_arr, device_array(alive)),
+                                       device_array(False)),
                 (physics, search, chunk_steps, fixed_dt, len(devices), True))
-            compiled[key] = partial(_with_boot, program, no, yes)
+            compiled[key] = with_boot_flag(program)
             stats.compile_s += _time.perf_counter() - t0
             stats.compiled_chunks += 1
         return compiled[key]
 
-    no, yes = device_array(False), device_array(True)
     zero = device_array(0.0, dtype)
     states = blank_state(batch, params_b, physics)
     dt_min_arr = device_array(np.zeros(m), dtype)  # dt_min follows from the first step
@@ -416,11 +417,6 @@ def run_batch(particles: Sequence[Particles], params: Sequence[Params], physics:
     return BatchResult(final=jax.tree.map(real, states), frames=frames, failures=failures,
                        stats=stats, physics=ctx["physics"], search=ctx["search"],
                        nbrs=jax.tree.map(real, nbrs))
-
-
-def _with_boot(program, no, yes, *args, boot=False):
-    """A chunk compiled with the booting flag, called as one without it (or with ``boot``)."""
-    return program(*args, yes if boot else no)
 
 
 def _placement(devices: list):

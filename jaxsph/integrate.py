@@ -87,8 +87,12 @@ def _start_alpha(particles: Particles, params: Params, physics: Physics) -> Arra
         return None
     if particles.alpha is not None:
         return particles.alpha
-    start = params.alpha_min if physics.viscosity_switch == "cd10" else params.alpha
-    return jnp.full_like(particles.internal_energy, 1.0) * start
+    return jnp.full_like(particles.internal_energy, 1.0) * _switch_start(params, physics)
+
+
+def _switch_start(params: Params, physics: Physics):
+    """The alpha a per-particle switch starts from: cd10 at its floor, mm97 at its ceiling."""
+    return params.alpha_min if physics.viscosity_switch == "cd10" else params.alpha
 
 
 def bootstrap(particles: Particles, nbrs: NeighborList, params: Params, physics: Physics,
@@ -123,8 +127,7 @@ def blank_state(particles: Particles, params: Params, physics: Physics) -> SimSt
     dtype = p.position.dtype
     lead = p.internal_energy.shape[:-1]  # () for one state, (m,) for a batch of members
     if lead and physics.alpha_switch and p.alpha is None:  # each member's own start value
-        start = params.alpha_min if physics.viscosity_switch == "cd10" else params.alpha
-        alpha = device_array(np.asarray(start, dtype)[:, None]
+        alpha = device_array(np.asarray(_switch_start(params, physics), dtype)[:, None]
                              * np.ones(p.internal_energy.shape, dtype))
     else:
         alpha = _start_alpha(p, params, physics)
@@ -632,14 +635,18 @@ def compile_chunk(physics: Physics, search: NeighborSearch, n_steps: int, state:
         "chunk", make_chunk(physics, search, n_steps, fixed_dt, with_observe),
         (state, nbrs, params, t_end, dt_min) + flag,
         (physics, search, n_steps, fixed_dt, with_observe, boot))
-    if not boot:
-        return program
-    yes = device_array(True)
+    return with_boot_flag(program) if boot else program
 
-    def chunk(state, nbrs, params, t_end, dt_min, boot=False):
-        return program(state, nbrs, params, t_end, dt_min, yes if boot else no)
 
-    return chunk
+def with_boot_flag(program: Callable) -> Callable:
+    """A program compiled with a trailing booting flag, called as one without it, or with
+    ``boot=True`` for its booting pass (the flags are device arrays made once)."""
+    no, yes = device_array(False), device_array(True)
+
+    def call(*args, boot=False):
+        return program(*args, yes if boot else no)
+
+    return call
 
 
 RECOVERABLE = NEIGHBOR_OVERFLOW | H_BEYOND_LIST | H_NOT_CONVERGED
