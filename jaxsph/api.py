@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time as _time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -184,7 +185,7 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
         precision: str = "f64", out: str | Path | None = None, progress: bool = False,
         save_frames: bool = True, neighbor: NeighborSettings | None = None,
         timings: dict | None = None, save_every: float | None = None,
-        **overrides: Any) -> Result:
+        on_running: Callable[[], None] | None = None, **overrides: Any) -> Result:
     """Run a scene, like ``jaxsph run SCENE`` on the command line.
 
     Args:
@@ -202,6 +203,10 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
             ``out/frames.h5`` as the run goes and not kept in memory (``frames`` then holds
             the first and the last; the summary's conservation covers them all, the
             scene's own figures only those two).
+        on_running: called once, when the first chunk of steps has run: the programs
+            are compiled or loaded by then, so work it hands to another thread overlaps the
+            steps (which release the GIL) instead of the set-up (the CLI imports
+            matplotlib so).
         **overrides: scene parameters, physics options (kernel, formulation, eta_h, ...),
             ``alpha``/``beta``, and run options ``fixed_dt``, ``chunk_steps``, ``max_steps``,
             ``dt_min``, ``capacity_multiplier``, ``cutoff_margin``, ``skin``,
@@ -250,6 +255,15 @@ def run(scene: str | Scene = "sod", *, n: int | None = None, t_end: float | None
             bar.n = min(float(state.time), t_final)
             bar.set_postfix(step=int(state.step), refresh=False)
             bar.refresh()
+
+    if on_running is not None:
+        shown, once = callback, [on_running]
+
+        def callback(state):
+            if once:
+                once.pop()()
+            if shown is not None:
+                shown(state)
 
     save_times = writer = None
     streamed: list[dict] = []

@@ -100,9 +100,12 @@ def cmd_run(args, import_s: float) -> int:
     out = Path(args.out or f"{DEFAULT_OUT}/{args.scene}")
     from .plot import preload
 
-    preload()  # the plot's import overlaps the run
+    # The plot's import overlaps the steps. Started before the set-up, it took the GIL
+    # from it instead: half the main thread's time while it lasted (a warm run's program
+    # loading and h solve are Python).
     res = api.run(args.scene, precision=args.precision, out=out, progress=not args.quiet,
-                  timings={"import_s": import_s}, save_every=args.save_every, **overrides)
+                  timings={"import_s": import_s}, save_every=args.save_every,
+                  on_running=preload, **overrides)
     print_summary(res.summary)
     extra = f", {out}/frames.h5 ({res.summary['frames_h5']['frames']} frames)" if (
         "frames_h5" in res.summary) else ""

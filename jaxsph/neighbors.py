@@ -127,7 +127,9 @@ class NeighborSettings:
         blast: the flow is a blast (its hot centre's h grows many-fold while the gas it
             sweeps up crowds the cells): when particles first reach past a cell, every
             buffer is sized for what follows at once, not grown step by step (each
-            re-allocation costs a compilation). The blast scenes set it.
+            re-allocation costs a compilation). On a 1-D line, which has no cells, an
+            overflowing window and extra block grow twice as fast instead. The blast
+            scenes set it (Sedov, Noh and the two blasts between walls).
         compact: "auto", "on" or "off": whether the physics passes run on the listed pairs
             compacted, at every CALCFORCE, to those within their own supports (see
             :func:`jaxsph.pairs.compact_block`). "auto" compacts where the list's slots are
@@ -1140,6 +1142,11 @@ def allocate(physics: Physics, position: Array, h: Array,
     # reaches crossed the cell size looks the same at that moment, h spread by 2 %, but its
     # large set stays small and its rows short: hence the setting.)
     onset = keep and full and not previous.large and settings.blast
+    # A blast on a line has no large set: its hot gas's h grows many-fold and the window
+    # with it, step after step (the two blasts between walls grew theirs 5 -> 10 -> 24 ->
+    # 56 -> 112, each size a compilation of 5 s against a run of 5 s). Once its buffers
+    # overflow, the window and the extra block grow twice as fast.
+    boost = 2.0 if dim == 1 and keep and grow and settings.blast else 1.0
     mult = settings.capacity_multiplier
     grid, large = None, 0
     line = dim == 1 and settings.method in ("auto", "window")
@@ -1193,7 +1200,8 @@ def allocate(physics: Physics, position: Array, h: Array,
         # shock that compresses the line brings more particles within a reach).
         w_need = max(_window_need(physics, p, a, b)
                      for (p, _), (a, b) in zip(states, pairs, strict=True)) * mult + 1
-        w = settle(w_need, previous.window, CELLS_FULL, 2.0) if keep else round_capacity(
+        w = settle(w_need, previous.window, CELLS_FULL, 2.0 * boost,
+                   1.5 * boost) if keep else round_capacity(
             w_need, 2)
         if 2 * w + 3 <= n:
             search = replace(search, window=int(w))
@@ -1215,9 +1223,10 @@ def allocate(physics: Physics, position: Array, h: Array,
             rows_need = long_rows * mult + 4
             if slots_full and not previous.extra_rows:
                 rows_need = max(rows_need, n / 32)
-            M = settle(rows_need, previous.extra_rows, EXTRA_FULL, 2.0)
+            M = settle(rows_need, previous.extra_rows, EXTRA_FULL, 2.0 * boost, 1.5 * boost)
             K2 = settle(max(float(need.max()) * mult - K, (4 * K if onset else K)
-                            if slots_full else 1), previous.extra_capacity, SLOTS_FULL)
+                            if slots_full else 1), previous.extra_capacity, SLOTS_FULL,
+                        3.0 * boost, 1.5 * boost)
         else:
             M, K2 = 0, 0
     K = min(K, max(n - 1, 1))

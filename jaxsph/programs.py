@@ -288,14 +288,25 @@ def _compile(fn: Callable, args: tuple, label: str | None):
     ("Function ... not found"). Should the cache serve it anyway (its file here was
     deleted, say), :func:`compiled` compiles it again under a fresh name
     (:func:`_cache_hits` tells)."""
-    if label is not None:
-        inner = fn
+    if label is None:
+        return jax.jit(fn).lower(*args).compile()
+    inner = fn
 
-        def fn(*a):
-            return inner(*a)
+    def fn(*a):
+        return inner(*a)
 
-        fn.__name__ = fn.__qualname__ = label
-    return jax.jit(fn).lower(*args).compile()
+    fn.__name__ = fn.__qualname__ = label
+    # Kept here whole, the program is not also written to JAX's cache, which would never
+    # serve it usefully (see above): a cold Sod run serialized and wrote its three kept
+    # programs twice, 0.10 s of JAX's writes beside 0.06 s of these. (The shortest
+    # compile time JAX writes is the public switch for it.)
+    key = "jax_persistent_cache_min_compile_time_secs"
+    floor = getattr(jax.config, key)
+    jax.config.update(key, float("inf"))
+    try:
+        return jax.jit(fn).lower(*args).compile()
+    finally:
+        jax.config.update(key, floor)
 
 
 _HITS = [0, False]  # JAX's persistent-cache hits seen; listener registered

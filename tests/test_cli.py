@@ -13,6 +13,27 @@ import pytest
 from jaxsph.cli import main
 
 
+def test_the_running_hook_fires_once_after_the_programs_are_ready():
+    """``jaxsph.run(on_running=...)`` (the CLI imports matplotlib from it, so that the import
+    overlaps the steps rather than the set-up): called once, after the first chunk, when
+    every program of the run is compiled or loaded; the run is the one without it."""
+    import jaxsph
+    from jaxsph import programs
+
+    seen = []
+
+    def hook():
+        seen.append(programs.COUNTS["compiled"] + programs.COUNTS["loaded"])
+
+    kw = dict(n=120, t_end=0.01, chunk_steps=10)
+    res = jaxsph.run("sod", on_running=hook, **kw)
+    assert res.stats.chunks >= 3  # several chunks, one call
+    assert seen == [programs.COUNTS["compiled"] + programs.COUNTS["loaded"]]
+    plain = jaxsph.run("sod", **kw)
+    for k in ("position", "velocity", "internal_energy"):
+        np.testing.assert_array_equal(res.frames[-1][k], plain.frames[-1][k])
+
+
 def test_run_writes_summary_snapshot_and_plot(tmp_path, capsys):
     out = tmp_path / "sod"
     code = main(["run", "sod", "--n", "180", "--t-end", "0.05", "--set", "alpha=0.8",
@@ -100,10 +121,11 @@ def _cli(args, env, timeout=300):
 
 
 def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
-    """On by default under $XDG_CACHE_HOME/jaxsph/xla: a second run finds every program
-    it keeps there (no new entries), loads the run's own programs whole from programs/,
-    prints none of the CPU loader's warnings and ends in the same state; --no-compile-cache
-    keeps nothing, and errors still reach stderr."""
+    """On by default under $XDG_CACHE_HOME/jaxsph: JAX's cache in xla/ (a second run adds
+    no entry; the run's own programs are not written there, see test_programs), the
+    run's programs kept whole in programs/, which a second run loads all of, printing none
+    of the CPU loader's warnings and ending in the same state; --no-compile-cache keeps
+    nothing, and errors still reach stderr."""
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg")}
     env.pop("JAXSPH_COMPILE_CACHE", None)
     env.pop("JAXSPH_CACHE", None)
@@ -111,8 +133,8 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     first = _cli(run + ["--out", str(tmp_path / "a")], env)
     assert first.returncode == 0, first.stderr
     cache = tmp_path / "xdg" / "jaxsph" / "xla"
+    assert cache.is_dir()
     kept = sorted(p.name for p in cache.iterdir())
-    assert kept
     second = _cli(run + ["--out", str(tmp_path / "b")], env)
     assert second.returncode == 0, second.stderr
     assert sorted(p.name for p in cache.iterdir()) == kept
@@ -142,11 +164,11 @@ def _same_final(a_dir, b_dir):
 
 
 @pytest.mark.slow
-def test_programs_that_jax_cache_serves_are_compiled_afresh_to_be_kept(tmp_path):
-    """Without programs/ (deleted, pruned) but with JAX's cache warm, JAX's cache serves
-    the run's programs, and its executables do not serialize whole (once loaded they fail
-    to run): each is compiled once more to be kept, and the next run loads those and ends
-    in the same state."""
+def test_programs_deleted_from_programs_dir_are_compiled_once_again(tmp_path):
+    """Without programs/ (deleted, pruned) but with JAX's cache warm: JAX's cache holds
+    none of the run's own programs (they are not written there), so each is compiled once
+    to be kept, and the next run loads those and ends in the same state. (Where JAX's cache
+    serves one all the same, see test_programs.)"""
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg")}
     env.pop("JAXSPH_COMPILE_CACHE", None)
     env.pop("JAXSPH_CACHE", None)
@@ -158,7 +180,7 @@ def test_programs_that_jax_cache_serves_are_compiled_afresh_to_be_kept(tmp_path)
     again = _cli(run + ["--out", str(tmp_path / "b")], env)
     assert again.returncode == 0, again.stderr
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
-    assert summary["programs"] == {"loaded": 0, "compiled": 2 * made}
+    assert summary["programs"] == {"loaded": 0, "compiled": made}
     last = _cli(run + ["--out", str(tmp_path / "c")], env)
     assert last.returncode == 0, last.stderr
     summary = json.loads((tmp_path / "c" / "summary.json").read_text())

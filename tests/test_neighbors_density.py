@@ -1,6 +1,7 @@
 """Neighbour lists against brute force; summation density on lattices (SPEC.md 2, 3)."""
 
 import itertools
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -172,6 +173,49 @@ def test_a_1d_line_is_searched_in_a_window_of_its_x_order():
     with pytest.raises(ValueError, match="window search is for 1-D"):
         allocate(Physics(dim=2, box=(1.0, 1.0)), jnp.asarray(rng.uniform(0, 1, (50, 2))),
                  jnp.full(50, 0.05), NeighborSettings(method="window"))
+
+
+def test_a_1d_blast_grows_its_window_and_extra_block_twice_as_fast():
+    """A line in a blast (``blast=True``) has no large set to mark its onset, and its hot
+    gas's h grows many-fold: once its buffers overflow, the window and the extra block
+    grow twice as fast as elsewhere (each size is a compilation), and the grown list still
+    lists every pair. Without the setting, and in a re-sizing with no overflow (the solve
+    before a run), the sizes are as before."""
+    from jaxsph.neighbors import CELLS_FULL, EXTRA_FULL, SLOTS_FULL
+
+    rng = np.random.default_rng(6)
+    n, L = 400, 4.0
+    physics = Physics(dim=1, box=(L,))
+    pos = ((np.arange(n) + 0.5 + rng.uniform(-0.2, 0.2, n)) * L / n)[:, None]
+    h = np.full(n, 1.2 * L / n)
+    warm = h.copy()
+    warm[195:205] *= 1.5  # a few long rows: the list has an extra block
+    hot = h.copy()
+    hot[192:208] *= 1.8  # the hot region grows: every buffer overflows
+    sized = {}
+    for blast in (False, True):
+        settings = NeighborSettings(blast=blast)
+        search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(warm), settings)
+        assert search.extra_rows > 0
+        bits = int(jax.jit(search.build)(jnp.asarray(pos), jnp.asarray(hot), nbrs).overflow)
+        assert bits & CELLS_FULL and bits & SLOTS_FULL and bits & EXTRA_FULL, bits
+        grown, nb2 = allocate(physics, jnp.asarray(pos), jnp.asarray(hot), settings,
+                              previous=search, grow=bits)
+        rebuilt = jax.jit(grown.build)(jnp.asarray(pos), jnp.asarray(hot), nb2)
+        assert int(rebuilt.overflow) == 0
+        R = REACH[1] * hot
+        expected = _brute_pairs(pos, np.maximum(R[:, None], R[None, :]), (L,), [True])
+        assert _list_pairs(rebuilt) == expected == _list_pairs(nb2)
+        again, _ = allocate(physics, jnp.asarray(pos), jnp.asarray(hot), settings,
+                            previous=search)
+        sized[blast] = (search, grown, again)
+    (s0, plain, again0), (s1, fast, again1) = sized[False], sized[True]
+    assert replace(s1, settings=s0.settings) == s0  # the same list before the overflow
+    assert plain.window >= 2 * s0.window and fast.window >= 2 * plain.window
+    assert fast.extra_rows >= 2 * plain.extra_rows
+    assert fast.extra_capacity >= 2 * plain.extra_capacity
+    assert fast.capacity == plain.capacity  # K: the typical row, as before
+    assert again0 == replace(again1, settings=again0.settings)
 
 
 def _ranked_reference(ok, cand, start, width, n):

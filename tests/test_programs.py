@@ -20,6 +20,32 @@ def kept(tmp_path):
     programs.clear_memory()
 
 
+_CACHE_CONFIG = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                 "jax_persistent_cache_min_entry_size_bytes")
+
+
+@pytest.fixture
+def jax_cache(tmp_path):
+    """JAX's cache on in ``tmp_path / "xla"`` (programs kept beside it), and afterwards
+    the configuration as it was. JAX opens its cache once per process, at the first
+    compile, so it is reset on the way in and out."""
+    from jax.experimental.compilation_cache.compilation_cache import reset_cache
+
+    from jaxsph.cache import enable_compilation_cache
+
+    old = tuple(getattr(jax.config, n) for n in _CACHE_CONFIG)
+    programs.clear_memory()
+    reset_cache()
+    try:
+        yield enable_compilation_cache(tmp_path / "xla")
+    finally:
+        programs.keep_programs(None)
+        programs.clear_memory()
+        for name, value in zip(_CACHE_CONFIG, old, strict=True):
+            jax.config.update(name, value)
+        reset_cache()
+
+
 def _final(res):
     p = res.final.particles
     return [np.asarray(x) for x in (p.position, p.velocity, p.internal_energy,
@@ -116,6 +142,56 @@ def test_the_cache_switch_keeps_programs_beside_the_xla_cache(tmp_path):
                                 "jax_persistent_cache_min_compile_time_secs",
                                 "jax_persistent_cache_min_entry_size_bytes"), old, strict=True):
             jax.config.update(name, value)
+
+
+def test_a_kept_program_is_not_written_to_jax_s_cache_too(jax_cache, tmp_path):
+    """With the cache on, a program jaxsph keeps whole goes to its own ``programs/`` and
+    not also to JAX's cache (which would never serve it, and writing it cost a cold Sod run
+    0.1 s); a program compiled by plain ``jax.jit`` still goes to JAX's cache; the shortest
+    compile time JAX writes is left as it was."""
+    xla = jax_cache
+    x = np.linspace(0.0, 1.0, 7)
+
+    def entries():
+        return sorted(p.name for p in xla.iterdir()) if xla.exists() else []
+
+    before = entries()
+    kept = programs.compiled("kept_tanh", lambda y: jnp.tanh(y) * 5.0, (x,), ("tanh5",))
+    assert [p.name.split("-")[0] for p in (tmp_path / "xla-programs").iterdir()] == [
+        "kept_tanh"]
+    assert entries() == before
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+    jax.jit(lambda y: jnp.sinh(y) * 7.0).lower(x).compile()
+    assert len(entries()) == len(before) + 1
+    np.testing.assert_allclose(np.asarray(kept(x)), np.tanh(x) * 5.0, rtol=1e-15)
+
+
+def test_a_program_that_jax_s_cache_serves_is_compiled_afresh_to_be_kept(jax_cache):
+    """Should JAX's cache hold a program under a kept program's name (written by hand
+    here), it would serve an executable that does not serialize whole (once loaded it
+    fails to run): the program is then compiled once more under a fresh name, kept, and
+    loads and runs in the next process (here: after the memory is cleared)."""
+    x = np.linspace(0.0, 2.0, 9)
+
+    def f(y):
+        return jnp.cosh(y) * 3.0
+
+    key = programs.program_key("served", (x,), ("cosh3",))
+
+    def g(*a):
+        return f(*a)
+
+    g.__name__ = g.__qualname__ = f"jaxsph_served_{key[:16]}"
+    jax.jit(g).lower(x).compile()  # into JAX's cache, under the kept program's name
+    before = dict(programs.COUNTS)
+    prog = programs.compiled("served", f, (x,), ("cosh3",))
+    assert programs.COUNTS["compiled"] == before["compiled"] + 2
+    assert programs.COUNTS["kept"] == before["kept"] + 1
+    np.testing.assert_allclose(np.asarray(prog(x)), np.cosh(x) * 3.0, rtol=1e-15)
+    programs.clear_memory()
+    again = programs.compiled("served", f, (x,), ("cosh3",))
+    assert programs.COUNTS["loaded"] == before["loaded"] + 1
+    np.testing.assert_array_equal(np.asarray(again(x)), np.asarray(prog(x)))
 
 
 @pytest.mark.slow

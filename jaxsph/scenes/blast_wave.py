@@ -70,5 +70,6 @@ BLAST_WAVE = register(SceneSpec(
                 "16000-cell finite-volume run",
     builder=build_blast_wave,
     defaults=dict(n=400, t_end=REFERENCE_TIME),
+    run_defaults=dict(blast=True),
     docs=dict(n="particles on [0, 1]", t_end="end time (the reference exists at 0.038)"),
 ))
