@@ -110,8 +110,8 @@ def plot_profiles(path: str | Path, frame: dict, scene, reference=None, title: s
         ax.axis("off")
     fig.suptitle(title or f"t = {frame['time']:.4g}")
     # Fixed margins (in inches, for any column count) instead of ``tight_layout``, whose
-    # measuring pass drew every label once more: Sod's profiles took 0.24 s instead of
-    # 0.33-0.36 s (a warm ``jaxsph run sod`` takes about 2.8 s).
+    # measuring pass drew every label once more: Sod's layout and saving took 0.15 s
+    # instead of 0.32-0.36 s (a warm ``jaxsph run sod`` takes about 2.8 s).
     width = 5.0 * cols
     fig.subplots_adjust(left=0.8 / width, right=1.0 - 0.2 / width, bottom=0.55 / 7.0,
                         top=1.0 - 0.5 / 7.0, wspace=0.28, hspace=0.32)
