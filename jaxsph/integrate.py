@@ -489,19 +489,27 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
     body = make_chunk_body(physics, search, fixed_dt)
 
     def chunk(state, nbrs, params, t_end, dt_min, boot=False):
-        length = n_steps + (1 if with_observe else 0)
-        observing = jnp.arange(length) == n_steps
+        flags = _pass_flags(n_steps + (1 if with_observe else 0), n_steps, boot)
         if boot is False:  # compiled without the boot flag: no trace of it in the program
             out, _ = jax.lax.scan(lambda c, f: (body(c, f, params, t_end, dt_min), None),
-                                  chunk_start(state, nbrs), observing)
+                                  chunk_start(state, nbrs), flags)
         else:
-            flags = (observing & ~boot, (jnp.arange(length) == 0) & boot)
             out, _ = jax.lax.scan(
                 lambda c, f: (body(c, f[0], params, t_end, dt_min, f[1]), None),
                 chunk_start(state, nbrs), flags)
         return out[:6] + ((out[6] if with_observe else None),)
 
     return chunk
+
+
+def _pass_flags(length: int, n_steps: int, boot):
+    """A chunk's scan flags over its ``length`` passes: ``observing`` (the pass after the
+    ``n_steps`` steps), or with a traced ``boot`` flag ``(observing, booting)``, where
+    booting marks the first pass and leaves no pass observing."""
+    observing = jnp.arange(length) == n_steps
+    if boot is False:
+        return observing
+    return observing & ~boot, (jnp.arange(length) == 0) & boot
 
 
 def make_chunk_body(physics: Physics, search: NeighborSearch,
@@ -705,10 +713,7 @@ def make_ensemble_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
         zero = jnp.zeros((m,), jnp.int32)
         blank = {k: jnp.zeros_like(states.particles.smoothing_length) for k in OBSERVED}
         init = (states, nbrs, zero, minus, minus, zero, (blank, zero))
-        observing = jnp.arange(n_steps + 1) == n_steps
-        flags = observing if boot is False else (
-            observing & ~boot, (jnp.arange(n_steps + 1) == 0) & boot)
-        out, _ = jax.lax.scan(body, init, flags)
+        out, _ = jax.lax.scan(body, init, _pass_flags(n_steps + 1, n_steps, boot))
         return out
 
     return chunk
