@@ -58,6 +58,7 @@ from .integrate import (
 )
 from .neighbors import NeighborList, NeighborSearch, NeighborSettings, allocate, list_stats
 from .pairs import make_pairs
+from .physics import host_h
 from .physics.density import solve_smoothing_length
 from .shard import physics_for, placer
 from .state import Params, Particles, Physics, validate_params, validate_particles
@@ -164,15 +165,31 @@ def _converge_h(particles: Particles, nbrs: NeighborList, physics: Physics,
     return h, res, bits
 
 
+def _check_initial_h(residual: float, physics: Physics | None) -> None:
+    """ValueError for a non-finite initial h solve, or (given ``physics``) one short of
+    ``h_tol``."""
+    if not np.isfinite(residual):
+        raise ValueError("the initial smoothing-length solve gave a non-finite value; "
+                         "check masses and positions")
+    if physics is not None and residual > physics.h_tolerance:
+        raise ValueError(f"the initial smoothing-length solve did not reach h_tol = "
+                         f"{physics.h_tolerance:g} (residual {residual:.3g})")
+
+
 def prepare(particles: Particles, params: Params, physics: Physics,
             settings: NeighborSettings | None = None):
     """Validate, allocate the neighbour list and solve the initial h (host side).
 
     Returns ``(particles, search, nbrs)`` with h converged (adaptive h) and a list whose
-    margins cover every particle's support. The list is re-allocated after the solve only
-    where h moved past its margin or by more than 10 % (which would oversize it).
+    margins cover every particle's support.
 
-    Where the solve moved h past the first list's margin, the list for the next solve
+    A small system (up to about :data:`jaxsph.physics.host_h.HOST_PAIRS` pairs) solves h on
+    the host (:func:`jaxsph.physics.host_h.solve_h_host`: nothing to compile), and its list
+    is allocated once, at the solved h. A larger one solves on the device, on a list
+    allocated at the scene's h; that list is re-allocated after the solve only where h
+    moved past its margin or by more than 10 % (which would oversize it).
+
+    Where the device's solve moved h past the first list's margin, the list for the next solve
     keeps the first one's sizes where they suffice (``allocate(previous=...)``), so that
     solve reuses the program compiled for the first (a new size would trace and compile
     it again: about 0.3 s warm, 0.9 s cold for Sod); the run's own list is then allocated
@@ -183,6 +200,19 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     validate_params(params)
     particles = particles.astype(physics.dtype)
     settings = settings or NeighborSettings()
+    reach_over_h = NeighborSearch(physics=physics, settings=settings.for_dim(physics.dim),
+                                  capacity=1, grid=None).radius(1.0, settings.cutoff_margin)
+    if physics.adaptive_h and (host_h.expected_pairs(physics, particles.n, reach_over_h)
+                               <= host_h.HOST_PAIRS):
+        h, res = host_h.solve_h_host(physics, particles.position, particles.mass,
+                                     particles.smoothing_length, reach_over_h)
+        _check_initial_h(res, physics)
+        particles = Particles(particles.position, particles.velocity,
+                              particles.internal_energy, particles.mass,
+                              device_array(h, physics.dtype), particles.alpha)
+        search, nbrs = allocate(physics, particles.position, particles.smoothing_length,
+                                settings)
+        return particles, search, nbrs
     search, nbrs = allocate(physics, particles.position, particles.smoothing_length, settings)
     if not physics.adaptive_h:
         return particles, search, nbrs
@@ -198,9 +228,7 @@ def prepare(particles: Particles, params: Params, physics: Physics,
                                     settings, previous=search, grow=int(bits))
             grown = True
             continue
-        if not np.isfinite(float(res)):
-            raise ValueError("the initial smoothing-length solve gave a non-finite value; "
-                             "check masses and positions")
+        _check_initial_h(float(res), None)
         particles = Particles(particles.position, particles.velocity,
                               particles.internal_energy, particles.mass, h, particles.alpha)
         ratio = np.asarray(h) / np.asarray(nbrs.h)

@@ -6,7 +6,9 @@ Every kernel has the same interface: ``w(r, h, dim)`` is the kernel value,
 ``dw_dh(r, h, dim)`` is the derivative with respect to h at fixed r (used by the
 adaptive-h solve and the grad-h correction). ``support`` is the support radius in
 units of h. All functions take arrays of any shape (``r`` and ``h`` broadcast), are
-pure and jit/vmap-able.
+pure and jit/vmap-able. Given host values only (numpy arrays and numbers) they compute in
+numpy, with no program to compile (the initial h solve and the lattice sums of the set-up
+run there); anything else (jax arrays, tracers) goes through ``jax.numpy``.
 
 The kernels are written as ``W = sigma_d / h^d f(q)`` with ``q = r / h``:
 
@@ -20,15 +22,28 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
+
+
+def _xp(x):
+    """numpy for a host value (a numpy array or a number), else ``jax.numpy``."""
+    return jnp if isinstance(x, (jax.Array, jax.core.Tracer)) else np
+
+
+def _clip0(x):
+    """``max(x, 0)``, as ``jnp.clip(x, 0.0)`` gives it (and numpy's clip on the host)."""
+    return _xp(x).clip(x, 0.0, None)
 
 
 def _safe_div(num: Array, den: Array, limit: Array | float) -> Array:
     """num / den with the value ``limit`` where den == 0, NaN-free in gradients too."""
+    xp = _xp(den)
     ok = den > 0
-    safe = jnp.where(ok, den, 1.0)
-    return jnp.where(ok, num / safe, limit)
+    safe = xp.where(ok, den, 1.0)
+    return xp.where(ok, num / safe, limit)
 
 
 @dataclass(frozen=True)
@@ -67,6 +82,14 @@ class Kernel:
         q = r / h
         return self.sigma(dim) / h ** (dim + 1) * self._df(q, dim)
 
+    def w_and_dw_dh(self, r: Array, h: Array, dim: int) -> tuple[Array, Array]:
+        """``(W, dW/dh)`` from one evaluation of f and f' (the host's h solve; equal to
+        :meth:`w` and :meth:`dw_dh` to round-off)."""
+        q = r / h
+        scale = self.sigma(dim) / h**dim
+        f = self._f(q, dim)
+        return scale * f, -scale / h * (dim * f + q * self._df(q, dim))
+
     def dw_dh(self, r: Array, h: Array, dim: int) -> Array:
         """dW/dh at fixed r: -(sigma/h^(d+1)) (d f(q) + q f'(q))."""
         q = r / h
@@ -85,18 +108,18 @@ class M4(Kernel):
 
     def _f(self, q, dim):
         inner = 1.0 - 1.5 * q**2 + 0.75 * q**3
-        outer = 0.25 * jnp.clip(2.0 - q, 0.0) ** 3
-        return jnp.where(q < 1.0, inner, outer)
+        outer = 0.25 * _clip0(2.0 - q) ** 3
+        return _xp(q).where(q < 1.0, inner, outer)
 
     def _df(self, q, dim):
         inner = -3.0 * q + 2.25 * q**2
-        outer = -0.75 * jnp.clip(2.0 - q, 0.0) ** 2
-        return jnp.where(q < 1.0, inner, outer)
+        outer = -0.75 * _clip0(2.0 - q) ** 2
+        return _xp(q).where(q < 1.0, inner, outer)
 
     def _df_over_q(self, q, dim):
         inner = -3.0 + 2.25 * q
-        outer = -0.75 * _safe_div(jnp.clip(2.0 - q, 0.0) ** 2, q, 0.0)
-        return jnp.where(q < 1.0, inner, outer)
+        outer = -0.75 * _safe_div(_clip0(2.0 - q) ** 2, q, 0.0)
+        return _xp(q).where(q < 1.0, inner, outer)
 
 
 @dataclass(frozen=True)
@@ -110,11 +133,11 @@ class M6(Kernel):
         return {1: 1.0 / 120.0, 2: 7.0 / (478.0 * math.pi), 3: 1.0 / (120.0 * math.pi)}[dim]
 
     def _f(self, q, dim):
-        a, b, c = (jnp.clip(s - q, 0.0) for s in (3.0, 2.0, 1.0))
+        a, b, c = (_clip0(s - q) for s in (3.0, 2.0, 1.0))
         return a**5 - 6.0 * b**5 + 15.0 * c**5
 
     def _df(self, q, dim):
-        a, b, c = (jnp.clip(s - q, 0.0) for s in (3.0, 2.0, 1.0))
+        a, b, c = (_clip0(s - q) for s in (3.0, 2.0, 1.0))
         return -5.0 * a**4 + 30.0 * b**4 - 75.0 * c**4
 
     def _df_over_q(self, q, dim):
@@ -122,7 +145,7 @@ class M6(Kernel):
         # q < 1 free of cancellation, the outer pieces have q >= 1.
         inner = -120.0 + 120.0 * q**2 - 50.0 * q**3  # exact f'(q)/q for q < 1
         outer = _safe_div(self._df(q, dim), q, -120.0)
-        return jnp.where(q < 1.0, inner, outer)
+        return _xp(q).where(q < 1.0, inner, outer)
 
 
 @dataclass(frozen=True)
@@ -136,19 +159,19 @@ class WendlandC2(Kernel):
         return {1: 5.0 / 8.0, 2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}[dim]
 
     def _f(self, q, dim):
-        s = jnp.clip(1.0 - 0.5 * q, 0.0)
+        s = _clip0(1.0 - 0.5 * q)
         if dim == 1:
             return s**3 * (1.0 + 1.5 * q)
         return s**4 * (1.0 + 2.0 * q)
 
     def _df(self, q, dim):
-        s = jnp.clip(1.0 - 0.5 * q, 0.0)
+        s = _clip0(1.0 - 0.5 * q)
         if dim == 1:
             return -3.0 * q * s**2
         return -5.0 * q * s**3
 
     def _df_over_q(self, q, dim):
-        s = jnp.clip(1.0 - 0.5 * q, 0.0)
+        s = _clip0(1.0 - 0.5 * q)
         if dim == 1:
             return -3.0 * s**2
         return -5.0 * s**3

@@ -990,14 +990,20 @@ def _host_displacement(physics: Physics, pos: np.ndarray, a: np.ndarray,
     d = np.empty((a.size, physics.dim))
     for k in range(physics.dim):
         col = np.ascontiguousarray(x[:, k])
-        dk = col.take(a) - col.take(b)
+        d[:, k] = col.take(a) - col.take(b)
+    return _host_wrap(physics, d)
+
+
+def _host_wrap(physics: Physics, d: np.ndarray) -> np.ndarray:
+    """Host: the differences ``d [P, dim]`` (float64) as minimum images on the periodic axes,
+    in place (see :func:`_host_displacement`)."""
+    for k in range(physics.dim):
         if physics.boundary[k][0] == "periodic":
             L = float(physics.box[k])
-            dk += 0.5 * L
+            dk = d[:, k] + 0.5 * L
             out = (dk < 0.0) | (dk >= L)
             dk[out] = np.mod(dk[out], L)
-            dk -= 0.5 * L
-        d[:, k] = dk
+            d[:, k] = dk - 0.5 * L
     return d
 
 

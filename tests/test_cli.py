@@ -140,8 +140,7 @@ def test_the_command_keeps_compiled_programs_in_the_user_cache(tmp_path):
     assert sorted(p.name for p in cache.iterdir()) == kept
     # the run's own programs are kept whole beside it, and the second run loads them all
     kept_whole = sorted(p.name for p in (cache.parent / "programs").iterdir())
-    assert {name.split("-")[0] for name in kept_whole} == {"chunk", "converge_h",
-                                                           "lattice_sum"}
+    assert [name.split("-")[0] for name in kept_whole] == ["chunk"]
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["programs"] == {"loaded": len(kept_whole), "compiled": 0}
     assert sorted(p.name for p in (cache.parent / "programs").iterdir()) == kept_whole

@@ -53,16 +53,14 @@ def _final(res):
 
 
 def test_a_second_run_loads_its_programs_and_ends_bit_for_bit_the_same(kept):
-    from jaxsph.scenes import base
-
-    base._lattice_density_factor.cache_clear()  # as a new process: the scene's sum too
+    """Sod's set-up compiles nothing (its lattice sum and h solve run in numpy): its one
+    program is the chunk, which a second run loads."""
     first = jaxsph.run("sod", n=120, t_end=0.02)
     made = first.summary["programs"]["compiled"]
     assert first.summary["programs"]["loaded"] == 0
     names = sorted(p.name.split("-")[0] for p in kept.iterdir())
-    assert len(names) == made and set(names) == {"chunk", "converge_h", "lattice_sum"}
+    assert made == 1 and names == ["chunk"]
     programs.clear_memory()  # as a new process: only the files remain
-    base._lattice_density_factor.cache_clear()
     second = jaxsph.run("sod", n=120, t_end=0.02)
     assert second.summary["programs"] == {"loaded": made, "compiled": 0}
     assert second.stats.steps == first.stats.steps > 0
@@ -71,7 +69,7 @@ def test_a_second_run_loads_its_programs_and_ends_bit_for_bit_the_same(kept):
     # another resolution is another program: compiled, not loaded
     programs.clear_memory()
     other = jaxsph.run("sod", n=100, t_end=0.02)
-    assert other.summary["programs"]["compiled"] >= 2
+    assert other.summary["programs"] == {"loaded": 0, "compiled": 1}
 
 
 def _key(fn_statics, x):
@@ -196,18 +194,14 @@ def test_a_program_that_jax_s_cache_serves_is_compiled_afresh_to_be_kept(jax_cac
 
 @pytest.mark.slow
 def test_an_ensemble_loads_its_programs_too(kept):
-    from jaxsph.scenes import base
-
     def run():
-        base._lattice_density_factor.cache_clear()  # as a new process: the scene's sum too
         before = dict(programs.COUNTS)
         res = jaxsph.ensemble("sod", vary=["alpha=0.5,1.5"], n=100, t_end=0.004)
         return res, {k: programs.COUNTS[k] - before[k] for k in ("loaded", "compiled")}
 
     first, made = run()
-    assert made["loaded"] == 0 and made["compiled"] >= 2
-    names = {p.name.split("-")[0] for p in kept.iterdir()}
-    assert "ensemble_chunk" in names and not any("bootstrap" in n for n in names)
+    assert made == {"loaded": 0, "compiled": 1}  # the set-up compiles nothing
+    assert [p.name.split("-")[0] for p in kept.iterdir()] == ["ensemble_chunk"]
     programs.clear_memory()
     second, again = run()
     assert again == {"loaded": made["compiled"], "compiled": 0}
@@ -328,10 +322,11 @@ print(json.dumps({"lowered": lowered, "programs": res.summary["programs"]}))
 
 @pytest.mark.slow
 def test_a_warm_process_lowers_no_program(tmp_path):
-    """A second process of the same run loads its programs and lowers nothing: the set-up's
-    host arrays reach the device without eager programs (``jaxsph._host``), the bootstrap
-    is the chunk's, and the lattice sum is kept like the run's programs (each lowering
-    cost about 17 ms of a warm run, about 20 of them before)."""
+    """The first process lowers one program, the chunk, and a second one loads it and lowers
+    nothing: the set-up's host arrays reach the device without eager programs
+    (``jaxsph._host``), the bootstrap is the chunk's, and the lattice sum and the initial h
+    solve run in numpy (each lowering cost about 17 ms of a warm run, about 20 of them
+    before)."""
     import json
     import os
     import subprocess
@@ -344,7 +339,6 @@ def test_a_warm_process_lowers_no_program(tmp_path):
                                       text=True).stdout.splitlines()[-1])
             for _ in range(2)]
     first, second = runs
-    kinds = {name.split("_")[1] for name in first["lowered"] if "jaxsph_" in name}
-    assert kinds >= {"chunk", "converge", "lattice"}  # the listener hears the lowerings
+    assert [name.split("_")[1] for name in first["lowered"]] == ["chunk"]
     assert second["lowered"] == []
     assert second["programs"] == {"loaded": first["programs"]["compiled"], "compiled": 0}

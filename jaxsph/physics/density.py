@@ -57,6 +57,18 @@ def _own_sums(blocks: Blocks, mass: Array, h: Array, kernel: Kernel, dim: int):
                                    mass * kernel.dw_dh(zero, h, dim)))
 
 
+def newton_step(h, rho, drho_dh, mass, physics: Physics, xp=jnp):
+    """One Newton step of ``g(h) = rho(h) - m (eta_h / h)^d = 0`` per particle, from the
+    own-h sums ``rho`` and ``d rho / dh`` at ``h``, limited to a factor of 2 (``xp``: the
+    array module, ``numpy`` for the host's solve of :mod:`jaxsph.physics.host_h`)."""
+    dim = physics.dim
+    target = mass * (physics.eta_h / h) ** dim
+    g = rho - target
+    dg = drho_dh + dim * target / h
+    step = xp.where(dg > 0, g / xp.where(dg > 0, dg, 1.0), 0.0)
+    return xp.clip(h - step, 0.5 * h, 2.0 * h)
+
+
 def _newton_solve(sums, consts, mass: Array, h0: Array, physics: Physics,
                   iterations: int) -> tuple[Array, Array, Array, Array]:
     """The solve of :func:`solve_smoothing_length` for the rows that ``sums(h, consts) ->
@@ -81,11 +93,7 @@ def _newton_solve(sums, consts, mass: Array, h0: Array, physics: Physics,
 
     def iterate(start, c, m):
         def newton(h, _):
-            rho, drho_dh = sums(h, c)
-            g = rho - target(h, m)
-            dg = drho_dh + dim * target(h, m) / h
-            step = jnp.where(dg > 0, g / jnp.where(dg > 0, dg, 1.0), 0.0)
-            return jnp.clip(h - step, 0.5 * h, 2.0 * h), None
+            return newton_step(h, *sums(h, c), m, physics, jnp), None
 
         return jax.lax.scan(newton, start, None, length=iterations)[0]
 

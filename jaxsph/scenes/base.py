@@ -224,30 +224,21 @@ def lattice_density_factor(physics: Physics) -> float:
     lattice equals the requested density exactly. Computed by direct summation.
     """
     return _lattice_density_factor(physics.kernel_obj, physics.dim, float(physics.eta_h),
-                                   bool(physics.adaptive_h), physics.kernel)
+                                   bool(physics.adaptive_h))
 
 
 @functools.lru_cache(maxsize=64)
-def _lattice_density_factor(kernel, dim: int, eta_h: float, adaptive_h: bool,
-                            name: str) -> float:
-    import jax.numpy as jnp
-
-    from .. import programs
-
+def _lattice_density_factor(kernel, dim: int, eta_h: float, adaptive_h: bool) -> float:
     reach = int(np.ceil(kernel.support * eta_h * 1.5)) + 1
     axis = np.arange(-reach, reach + 1, dtype=np.float64)
     grid = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
-    r = jnp.asarray(np.sqrt(np.sum(grid**2, axis=1)), jnp.float64)
-    # One compiled sum for every iteration (op by op, each iteration's operations compiled
-    # programs of their own: 0.3 s of a Sod run's set-up), kept with the run's programs
-    # (its lowering was the last one of a warm run's set-up: 60 ms). The kernel's name, the
-    # dimension and eta_h fix it (with the kernel registry, which the key holds).
-    values = programs.compiled("lattice_sum", lambda h: kernel.w(r, h, dim),
-                               (np.float64(eta_h),), (name, dim, eta_h))
+    r = np.sqrt(np.sum(grid**2, axis=1))
+    # In numpy (the kernels take host values): no program to compile (the compiled sum
+    # was 0.11-0.16 s of a cold Sod run's set-up).
     h = eta_h
     rho = 1.0
     for _ in range(200 if adaptive_h else 1):
-        rho = float(np.sum(np.asarray(values(np.float64(h)))))
+        rho = float(np.sum(kernel.w(r, h, dim)))
         h_new = eta_h * rho ** (-1.0 / dim)
         if not adaptive_h or abs(h_new - h) < 1e-15 * h:
             break
