@@ -66,39 +66,64 @@ def enable_compilation_cache(path: str | Path | None = None,
 LOADER_LINE = b"cpu_aot_loader.cc"
 
 
+# The filter: standard input to standard output, line by line, less the loader's lines.
+_FILTER = (
+    "import sys\n"
+    "src, dst = sys.stdin.buffer, sys.stdout.buffer\n"
+    "for line in src:\n"
+    "    if {marker!r} not in line:\n"
+    "        dst.write(line)\n"
+    "        dst.flush()\n")
+
+
 def drop_loader_lines() -> None:
-    """Route file descriptor 2 through a pipe that forwards every line except the CPU
-    loader's feature warnings (:data:`LOADER_LINE`) to the real standard error, for the rest
-    of the process (the command line's entry point calls it; a library must not). At exit the
-    pipe is closed and drained, so nothing written before is lost."""
+    """Route file descriptor 2 through a pipe to a small filter process that forwards every
+    line except the CPU loader's feature warnings (:data:`LOADER_LINE`) to the real standard
+    error, for the rest of the process (the command line's entry point calls it; a library
+    must not).
+
+    The filter is a process of its own, so that what a process that aborts writes last
+    (XLA's fatal errors: an unknown flag in ``XLA_FLAGS``, a failed check) still reaches
+    the terminal: a thread of the aborting process dies with its pipe's content. The filter
+    ignores SIGINT (a Ctrl-C reaches the whole process group), and ends when the last
+    writer closes the pipe. At exit the pipe is closed and the filter waited for, so nothing
+    written before is lost."""
     import atexit
+    import signal
+    import subprocess
     import sys
-    import threading
 
     try:
         real = os.dup(2)
         read, write = os.pipe()
     except OSError:
         return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited: the filter ignores it
+    try:
+        child = subprocess.Popen([sys.executable, "-S", "-E", "-c",
+                                  _FILTER.format(marker=LOADER_LINE)],
+                                 stdin=read, stdout=real, close_fds=True)
+    except OSError:
+        os.close(read)
+        os.close(write)
+        os.close(real)
+        return
+    finally:
+        signal.signal(signal.SIGINT, old)
+    os.close(read)
     sys.stderr.flush()
     os.dup2(write, 2)
     os.close(write)
-
-    def pump():
-        with os.fdopen(read, "rb") as src, os.fdopen(real, "wb", buffering=0) as dst:
-            for line in src:
-                if LOADER_LINE not in line:
-                    dst.write(line)
-
-    thread = threading.Thread(target=pump, name="jaxsph-stderr", daemon=True)
-    thread.start()
 
     def close():
         try:
             sys.stderr.flush()
         except (OSError, ValueError):
             pass
-        os.dup2(os.dup(real), 2)  # the pipe's last writer closes: the pump sees its end
-        thread.join(timeout=5.0)
+        os.dup2(real, 2)  # the pipe's last writer closes: the filter sees its end
+        try:
+            child.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            pass
 
     atexit.register(close)

@@ -202,3 +202,17 @@ def test_the_compile_cache_switch():
             assert compile_cache_on(on) is want
     finally:
         os.environ["JAXSPH_COMPILE_CACHE"] = old if old is not None else "0"
+
+
+def test_a_fatal_error_of_xla_reaches_standard_error(tmp_path):
+    """The loader-line filter is a process of its own: the last line of a process that
+    aborts (XLA's fatal error for an unknown flag) still reaches standard error, and the
+    filter passes the lines written before (the loader's own are dropped)."""
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg"),
+           "XLA_FLAGS": "--xla_no_such_flag=1"}
+    env.pop("JAXSPH_COMPILE_CACHE", None)
+    bad = _cli(["run", "sod", "--n", "120", "--t-end", "0.01", "--quiet",
+                "--out", str(tmp_path / "a")], env, timeout=120)
+    assert bad.returncode != 0
+    assert "Unknown flag in XLA_FLAGS: --xla_no_such_flag=1" in bad.stderr
+    assert not (tmp_path / "a" / "summary.json").exists()
