@@ -81,8 +81,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from . import _jaxmd
 from ._host import device_array
-from ._jaxmd import partition, space  # noqa: F401  (space re-exported for users)
+from ._jaxmd import space  # noqa: F401  (re-exported for users)
 from .boundary import make_displacement, make_shift
 from .state import Physics
 
@@ -343,7 +344,7 @@ def _grid_positions(grid: CellGrid, position: Array) -> Array:
 
 def _cell_list(grid: CellGrid, position: Array):
     """jax-md's cell list of ``position`` on ``grid``."""
-    fns = partition.cell_list(np.asarray(grid.extent, np.float64), grid.cell)
+    fns = _jaxmd.partition.cell_list(np.asarray(grid.extent, np.float64), grid.cell)
     with jax.numpy_rank_promotion("allow"):  # jax-md broadcasts implicitly
         return fns.update(_grid_positions(grid, position), grid.capacity)
 
