@@ -104,3 +104,18 @@ def test_a_solve_whose_h_grows_without_end_stops_with_a_message():
     physics = jaxsph.Physics(dim=1, box=(100.0,), boundary="open")
     with pytest.raises(ValueError, match="needed more than 20 neighbour searches"):
         host_h.solve_h_host(physics, np.array([[1.0]]), np.ones(1), np.full(1, 0.1), 2.5)
+
+
+def test_a_run_from_the_host_s_h_ends_where_one_from_the_device_s_does(monkeypatch):
+    """Sod with walls (its ghosts in the solve) run from each solve's h: the same steps, and
+    final fields equal to round-off (the solves differ in their last bits, and 150 steps
+    through a shock carry that little further)."""
+    runs = []
+    for bound in (host_h.HOST_PAIRS, 0):
+        monkeypatch.setattr(host_h, "HOST_PAIRS", bound)
+        runs.append(jaxsph.run("sod", n=200, boundary="walls", t_end=0.05))
+    host, dev = runs
+    assert host.stats.steps == dev.stats.steps > 100
+    for key in ("position", "velocity", "internal_energy", "density", "smoothing_length"):
+        a, b = host.frames[-1][key], dev.frames[-1][key]
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-11 * np.max(np.abs(b)), err_msg=key)
