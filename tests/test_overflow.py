@@ -82,14 +82,16 @@ def test_a_chunk_observes_its_final_state_as_observe_does():
 @pytest.mark.slow
 def test_a_full_compacted_block_is_recovered_and_matches_the_list_blocks(monkeypatch):
     """With the physics on compacted pairs sized short (the host's count of them cut to
-    60 %), the block fills in the initial h solve, is re-sized there, and the run ends as
-    one on the list's own blocks does; a block too small mid-run stops its chunk with
+    60 %), the block fills in the device's initial h solve and is re-sized there; with the
+    host's solve it fills at the bootstrap and the driver grows it. Either way the run ends
+    as one on the list's own blocks does; a block too small mid-run stops its chunk with
     COMPACT_FULL, which the driver treats as any list overflow."""
     import jax
 
     import jaxsph.neighbors as neighbors
     from jaxsph.integrate import bootstrap, make_chunk
     from jaxsph.pairs import COMPACT_FULL, compact_block
+    from jaxsph.physics import host_h
 
     count = neighbors._host_compact_count
     monkeypatch.setattr(neighbors, "_host_compact_count",
@@ -97,9 +99,16 @@ def test_a_full_compacted_block_is_recovered_and_matches_the_list_blocks(monkeyp
     p, physics = _converging_flow()
     params = jaxsph.Params.create()
     settings = jaxsph.NeighborSettings(compact="on")
+    short = neighbors.round_capacity(0.6 * 1.25 * 16 * 16 * 20)
+    p_host, s_host, _ = jaxsph.prepare(p, params, physics, settings)
+    assert s_host.compact == short  # the host's solve uses no block: it stays short
+    bound = host_h.HOST_PAIRS
+    monkeypatch.setattr(host_h, "HOST_PAIRS", 0)  # the device's solve
     p1, first, nbrs = jaxsph.prepare(p, params, physics, settings)
-    assert first.compact >= 1.2 * neighbors.round_capacity(0.6 * 1.25 * 16 * 16 * 20)
+    assert first.compact >= 1.2 * short
+    monkeypatch.setattr(host_h, "HOST_PAIRS", bound)
     tight = jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10, neighbor=settings)
+    assert tight.stats.reallocations >= 1 and tight.search.compact >= 1.2 * short
     plain = jaxsph.run_particles(p, params, physics, 0.12, chunk_steps=10,
                                  neighbor=jaxsph.NeighborSettings(compact="off"))
     assert plain.search.compact == 0 and tight.search.compact > 0
