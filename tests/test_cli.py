@@ -206,8 +206,8 @@ def test_the_compile_cache_switch():
 
 def test_a_fatal_error_of_xla_reaches_standard_error(tmp_path):
     """The loader-line filter is a process of its own: the last line of a process that
-    aborts (XLA's fatal error for an unknown flag) still reaches standard error, and the
-    filter passes the lines written before (the loader's own are dropped)."""
+    aborts (XLA's fatal error for an unknown flag) still reaches standard error. (That the
+    loader's own lines are dropped is asked by the cache test above.)"""
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg"),
            "XLA_FLAGS": "--xla_no_such_flag=1"}
     env.pop("JAXSPH_COMPILE_CACHE", None)
