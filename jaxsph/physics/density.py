@@ -57,12 +57,17 @@ def _own_sums(blocks: Blocks, mass: Array, h: Array, kernel: Kernel, dim: int):
                                    mass * kernel.dw_dh(zero, h, dim)))
 
 
+def target_density(h, mass, physics: Physics):
+    """``m (eta_h / h)^d``: the density that h stands for (the h solve's right-hand side)."""
+    return mass * (physics.eta_h / h) ** physics.dim
+
+
 def newton_step(h, rho, drho_dh, mass, physics: Physics, xp=jnp):
     """One Newton step of ``g(h) = rho(h) - m (eta_h / h)^d = 0`` per particle, from the
     own-h sums ``rho`` and ``d rho / dh`` at ``h``, limited to a factor of 2 (``xp``: the
     array module, ``numpy`` for the host's solve of :mod:`jaxsph.physics.host_h`)."""
     dim = physics.dim
-    target = mass * (physics.eta_h / h) ** dim
+    target = target_density(h, mass, physics)
     g = rho - target
     dg = drho_dh + dim * target / h
     step = xp.where(dg > 0, g / xp.where(dg > 0, dg, 1.0), 0.0)
@@ -83,10 +88,8 @@ def _newton_solve(sums, consts, mass: Array, h0: Array, physics: Physics,
     linearisation whenever it is called, differentiated or not: tracing the initial h solve
     of Sod took 0.16-0.23 s with it and 0.07-0.09 s without. A ``custom_jvp`` rule is
     traced only where something differentiates it."""
-    dim, eta = physics.dim, physics.eta_h
-
     def target(h, m):
-        return m * (eta / h) ** dim
+        return target_density(h, m, physics)
 
     def residual(h, c, m):
         return sums(h, c)[0] - target(h, m)

@@ -36,7 +36,7 @@ import numpy as np
 from ..boundary import wall_images
 from ..neighbors import _host_displacement, _host_pairs, _host_wrap
 from ..state import Physics
-from .density import newton_step
+from .density import newton_step, target_density
 
 # Systems with up to about this many pairs within the listing reach are solved on the host
 # (the table above: there a warm process loses at most about 0.1 s, a cold one gains 0.5 s).
@@ -116,7 +116,7 @@ def solve_h_host(physics: Physics, position, mass, h0, reach_over_h: float,
                 break
         if inside:
             rho, _ = sums(h, a, r, mb)
-            target = mass * (physics.eta_h / h) ** dim
+            target = target_density(h, mass, physics)
             return h, float(np.max(np.abs(rho - target) / rho))
     raise ValueError(f"the initial smoothing-length solve needed more than {rebuilds} "
                      f"neighbour searches (h keeps growing: check masses and positions)")
