@@ -16,6 +16,9 @@ compiled on its own (``jax.jit``):
   consecutive chunks of one run, list builds included, and the builds it made (a chunk
   that overflows its list is re-run untimed on a re-allocated one, as in bench_box3d).
 
+Each with the ``jax.numpy`` passes (``Physics.pair_kernels="xla"``) and the native ones
+(``"native"``, :mod:`jaxsph.native`; ``--pair-kernels``).
+
 ``scan overhead`` is chunk minus step; ``builds share`` the builds' estimated part of the
 production step (builds x build / steps / production). (XLA's ``cost_analysis`` was tried
 for a flop rate and left out: it counts one pass of each loop body, so it undercounts the
@@ -23,7 +26,7 @@ row chunks' ``lax.map`` by their number.) Prints a table and writes
 ``results/breakdown.json``. Usage::
 
     python benchmarks/bench_breakdown.py [--n 32 48] [--precision f64 f32] [--repeats 5]
-        [--steps 10]
+        [--steps 10] [--pair-kernels xla native]
 """
 
 from __future__ import annotations
@@ -31,10 +34,12 @@ from __future__ import annotations
 import argparse
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from _common import compiled_chunk, machine, median, table, time_chunks, timed, write_json
 
 import jaxsph
+from jaxsph import native
 from jaxsph.integrate import make_step
 from jaxsph.neighbors import list_stats
 from jaxsph.pairs import make_pairs
@@ -42,9 +47,9 @@ from jaxsph.physics.density import compute_density
 from jaxsph.physics.forces import calcforce
 
 
-def _setup(n: int, precision: str, noise: float, steps: int):
+def _setup(n: int, precision: str, noise: float, steps: int, pair_kernels: str):
     scene = jaxsph.make_scene("uniform", dim=3, n=n, velocity_noise=noise)
-    physics = scene.physics.replace(precision=precision)
+    physics = scene.physics.replace(precision=precision, pair_kernels=pair_kernels)
     params = scene.params.astype(physics.dtype)
     p, search, nbrs = jaxsph.prepare(scene.particles, params, physics)
     compiled, state, nb0, t_end, dt_min, _ = compiled_chunk(p, params, physics, steps,
@@ -52,13 +57,19 @@ def _setup(n: int, precision: str, noise: float, steps: int):
     return p, params, physics, search, nbrs, compiled, state, nb0, t_end, dt_min
 
 
-def at_rest(n: int, precision: str, repeats: int, steps: int) -> dict:
+def at_rest(n: int, precision: str, repeats: int, steps: int, pair_kernels: str) -> dict:
     """The pieces on a lattice at rest (a fixed list: no rebuild anywhere)."""
     p, params, physics, search, nbrs, compiled, state, nb0, t_end, dt_min = _setup(
-        n, precision, 0.0, steps)
+        n, precision, 0.0, steps, pair_kernels)
     x, v, e, m, h = p.position, p.velocity, p.internal_energy, p.mass, p.smoothing_length
 
     def dens(x, m, h, nb):
+        if pair_kernels == "native":  # the native h solve (no extra rows on this box)
+            idx = nb.idx.astype(jnp.int32)
+            none = jnp.full(idx.shape[0], -1, jnp.int32)
+            return native.density(x, m, h, idx, none, jnp.full((1, 1), idx.shape[0],
+                                                                jnp.int32),
+                                  jnp.asarray(physics.box, m.dtype), physics)[1]
         blocks, _ = make_pairs(x, nb, search)
         return compute_density(blocks, m, h, physics).density
 
@@ -78,11 +89,11 @@ def at_rest(n: int, precision: str, repeats: int, steps: int) -> dict:
                               repeats=repeats) / steps}
 
 
-def production(n: int, precision: str, repeats: int, steps: int) -> dict:
+def production(n: int, precision: str, repeats: int, steps: int, pair_kernels: str) -> dict:
     """The chunk per step on the box with 5 % velocity noise, consecutive chunks of one run
     (list builds included), and the builds per step."""
     _, params, physics, search, _, compiled, s, nb, t_end, dt_min = _setup(
-        n, precision, 0.05, steps)
+        n, precision, 0.05, steps, pair_kernels)
     builds: list = []
     times, _, _, grown = time_chunks(compiled, s, nb, params, t_end, dt_min, repeats, steps,
                                      physics, search, builds)
@@ -91,9 +102,10 @@ def production(n: int, precision: str, repeats: int, steps: int) -> dict:
             "reallocations": grown}
 
 
-def measure(n: int, precision: str, repeats: int, steps: int) -> dict:
-    row = {"n_side": n, "precision": precision, **at_rest(n, precision, repeats, steps),
-           **production(n, precision, repeats, steps)}
+def measure(n: int, precision: str, repeats: int, steps: int, pair_kernels: str) -> dict:
+    row = {"n_side": n, "pair_kernels": pair_kernels, "precision": precision,
+           **at_rest(n, precision, repeats, steps, pair_kernels),
+           **production(n, precision, repeats, steps, pair_kernels)}
     pairs = row["particles"] * row["neighbours"]
     row["forces_s"] = row["calcforce_s"] - row["density_s"]
     row["scan_overhead_s"] = row["chunk_step_s"] - row["step_s"]
@@ -110,14 +122,18 @@ def main() -> None:
     ap.add_argument("--precision", nargs="+", default=["f64", "f32"])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--pair-kernels", nargs="+", default=["xla", "native"],
+                    choices=["xla", "native"])
     args = ap.parse_args()
     rows = []
     for n in args.n:
-        for precision in args.precision:
-            rows.append(measure(n, precision, args.repeats, args.steps))
-            print(f"done: {n}^3 {precision}", flush=True)
+        for pk in args.pair_kernels:
+            for precision in args.precision:
+                rows.append(measure(n, precision, args.repeats, args.steps, pk))
+                print(f"done: {n}^3 {pk} {precision}", flush=True)
             write_json("breakdown", {"machine": machine(), "args": vars(args), "rows": rows})
-    cols = [("n_side", "n", "d"), ("precision", "prec", ""), ("slots", "slots", ".0f"),
+    cols = [("n_side", "n", "d"), ("pair_kernels", "pairs", ""), ("precision", "prec", ""),
+            ("slots", "slots", ".0f"),
             ("density_s", "density s", ".4f"), ("forces_s", "forces s", ".4f"),
             ("calcforce_s", "calcforce s", ".4f"), ("step_s", "step s", ".4f"),
             ("chunk_step_s", "chunk s/step", ".4f"), ("scan_overhead_s", "scan ovh s", ".4f"),

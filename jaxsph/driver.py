@@ -198,6 +198,10 @@ def prepare(particles: Particles, params: Params, physics: Physics,
     """
     validate_particles(particles, physics)
     validate_params(params)
+    if physics.pair_kernels == "native":
+        from . import native
+
+        native.load()  # builds on first use; NativeUnavailable says why it cannot
     particles = particles.astype(physics.dtype)
     settings = settings or NeighborSettings()
     reach_over_h = NeighborSearch(physics=physics, settings=settings.for_dim(physics.dim),

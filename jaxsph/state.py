@@ -37,6 +37,7 @@ ALPHA_SWITCHES = ("mm97", "mm97_balsara", "cd10")
 CONDUCTIVITIES = (None, "price2008", "velocity")
 GRADIENTS = ("kernel", "iad")
 EOS_CHOICES = ("ideal", "isothermal")
+PAIR_KERNELS = ("xla", "native")
 
 
 class Particles(eqx.Module):
@@ -160,6 +161,14 @@ class Physics:
         cfl: Courant factor C_cfl (SPEC.md section 7).
         force_cfl: the force-criterion factor C_f.
         precision: "f64" (reference) or "f32" (speed option); arrays are cast to it.
+        pair_kernels: how CALCFORCE evaluates its passes over the pairs: "xla" (jax.numpy,
+            compiled by XLA; every option) or "native" (compiled C++ loops called through
+            XLA's foreign function interface, :mod:`jaxsph.native`; the default physics
+            only: grad-h with adaptive h, the Monaghan viscosity or none, kernel gradients,
+            no switch, no conductivity, periodic or open axes, no walls). The native
+            passes skip the list's padded slots and the pairs outside both supports; they
+            agree with "xla" to round-off, and their reverse-mode derivatives are those of
+            "xla" (a custom VJP).
         row_chunk: the passes over the real pairs run this many particles (rows) at a time
             where there are more and the list holds at least 2^20 slots
             (:class:`jaxsph.pairs.RowChunks`, :data:`jaxsph.pairs.CHUNK_SLOTS`; 0: all rows
@@ -186,6 +195,7 @@ class Physics:
     force_cfl: float = 0.25
     precision: str = "f64"
     row_chunk: int = 4096
+    pair_kernels: str = "xla"
 
     @property
     def alpha_switch(self) -> bool:
@@ -235,6 +245,29 @@ class Physics:
                              f"{self.row_chunk!r}")
         if int(self.h_iterations) < 1:
             raise ValueError(f"h_iterations must be >= 1, got {self.h_iterations}")
+        if self.pair_kernels not in PAIR_KERNELS:
+            raise ValueError(f"pair_kernels must be one of {PAIR_KERNELS}, got "
+                             f"{self.pair_kernels!r}")
+        if self.pair_kernels == "native" and self.native_unsupported():
+            raise ValueError("pair_kernels='native' does not support "
+                             + "; ".join(self.native_unsupported())
+                             + " (use pair_kernels='xla')")
+
+    def native_unsupported(self) -> list[str]:
+        """The choices of this physics that the native pair kernels do not implement."""
+        out = []
+        if self.formulation != "gradh":
+            out.append(f"formulation {self.formulation!r}")
+        if self.viscosity_switch is not None:
+            out.append(f"viscosity_switch {self.viscosity_switch!r}")
+        if self.gradient != "kernel":
+            out.append(f"gradient {self.gradient!r}")
+        if self.conductivity is not None:
+            out.append(f"conductivity {self.conductivity!r}")
+        walls = [k for k, b in enumerate(self.boundary) if isinstance(b, tuple) and "wall" in b]
+        if walls:
+            out.append(f"walls (axes {walls})")
+        return out
 
     @property
     def h_tolerance(self) -> float:

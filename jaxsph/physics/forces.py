@@ -37,6 +37,8 @@ error; README, Accuracy). No Omega term enters (C already normalises the sum).
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -368,6 +370,9 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
         accel_prev: ``[n, dim]`` the last force evaluation's accelerations, from which the
             cd10 switch takes d(div v)/dt (None: zero, as at the first evaluation).
     """
+    if physics.pair_kernels == "native":
+        return _native_calcforce(position, velocity, internal_energy, mass, h, nbrs, params,
+                                 physics, search)
     blocks, overflow = jax.named_call(make_pairs, name="pairs")(position, nbrs, search)
     dens = jax.named_call(compute_density, name="density")(blocks, mass, h, physics)
     rho, h = dens.density, dens.smoothing_length
@@ -419,3 +424,61 @@ def calcforce(position: Array, velocity: Array, internal_energy: Array, mass: Ar
                        smoothing_length=h, omega=dens.omega, dt=dt, dt_limiter=limiter,
                        h_residual=dens.h_residual, overflow=overflow, dalpha_dt=dalpha,
                        alpha_loc=alpha_loc)
+
+
+def _native_passes(position, velocity, internal_energy, mass, h, nbrs, params,
+                   physics: Physics) -> Derivatives:
+    """CALCFORCE with the passes over the pairs in :mod:`jaxsph.native` (the default
+    physics; ``Physics.native_unsupported`` lists what it leaves out)."""
+    from .. import native
+
+    n, dim = position.shape
+    dtype = mass.dtype
+    idx = nbrs.idx.astype(jnp.int32)
+    m_extra = nbrs.extra_rows.shape[0]
+    if m_extra:
+        xrow = jnp.full(n, -1, jnp.int32).at[nbrs.extra_rows].set(
+            jnp.arange(m_extra, dtype=jnp.int32), mode="drop")
+        extra = nbrs.extra_idx.astype(jnp.int32)
+    else:
+        xrow = jnp.full(n, -1, jnp.int32)
+        extra = jnp.full((1, 1), n, jnp.int32)
+    box = jnp.asarray(physics.box, dtype)
+    with jax.named_scope("density"):
+        h, rho, drho_dh, rel = native.density(position, mass, h, idx, xrow, extra, box,
+                                              physics)
+        omega = 1.0 + h / (dim * rho) * drho_dh
+    P, c = pressure_and_sound_speed(rho, internal_energy, params, physics)
+    with jax.named_scope("forces"):
+        accel, dedt, mu_max = native.forces(position, velocity, mass, h, rho,
+                                            P / (omega * rho * rho), c, idx, xrow, extra,
+                                            box, params.alpha.astype(dtype),
+                                            params.beta.astype(dtype), physics)
+    dt, limiter = courant_dt(h, c, mu_max, accel, params, physics)
+    return Derivatives(accel=accel, dedt=dedt, density=rho, pressure=P, sound_speed=c,
+                       smoothing_length=h, omega=omega, dt=dt, dt_limiter=limiter,
+                       h_residual=jnp.max(rel), overflow=jnp.asarray(0, jnp.int32))
+
+
+def _native_calcforce(position, velocity, internal_energy, mass, h, nbrs, params,
+                      physics: Physics, search: NeighborSearch) -> Derivatives:
+    """The native CALCFORCE as a ``jax.custom_vjp``: the forward pass is
+    :func:`_native_passes`, the backward pass the VJP of the ``jax.numpy`` CALCFORCE at the
+    same inputs (the same function to round-off)."""
+    reference = physics.replace(pair_kernels="xla")
+    ref_search = dataclasses.replace(search, physics=search.physics.replace(pair_kernels="xla"))
+
+    @jax.custom_vjp
+    def run(position, velocity, internal_energy, mass, h, nbrs, params):
+        return _native_passes(position, velocity, internal_energy, mass, h, nbrs, params,
+                              physics)
+
+    def fwd(*args):
+        return run(*args), args
+
+    def bwd(args, cotangent):
+        _, vjp = jax.vjp(lambda *a: calcforce(*a[:6], a[6], reference, ref_search), *args)
+        return vjp(cotangent)
+
+    run.defvjp(fwd, bwd)
+    return run(position, velocity, internal_energy, mass, h, nbrs, params)

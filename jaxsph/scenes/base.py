@@ -20,7 +20,7 @@ from ..state import Params, Particles, Physics
 # Options every scene accepts through ``--set`` / keyword arguments.
 PHYSICS_OPTIONS = ("kernel", "formulation", "adaptive_h", "eta_h", "h_iterations", "h_tol",
                    "viscosity", "viscosity_switch", "gradient", "conductivity", "eos",
-                   "cfl", "force_cfl", "row_chunk")
+                   "cfl", "force_cfl", "row_chunk", "pair_kernels")
 PARAM_OPTIONS = ("alpha", "beta", "alpha_u", "alpha_min", "sigma")
 # Options that accept "none" to switch a term off.
 NULLABLE = ("viscosity", "viscosity_switch", "conductivity")

@@ -1,0 +1,603 @@
+// jaxsph's native pair kernels: XLA FFI handlers for the CPU (see __init__.py).
+//
+// Two passes over the real pairs of a neighbour list, each particle a row, as the
+// jax.numpy passes of jaxsph.physics.density and jaxsph.physics.forces compute them
+// (the same formulas; the sums in another order, so equal to round-off):
+//
+//   jaxsph_density: the adaptive-h Newton solve from the own-h sums
+//       rho_a = sum_b m_b W(r_ab, h_a) and d rho_a / d h_a (self term included), then the
+//       sums at the solved h and the relative residual.
+//   jaxsph_forces: the grad-h pressure terms (Physics.formulation "gradh"), the Monaghan
+//       viscosity (alpha, beta) and the compression work: dv/dt, de/dt and each row's
+//       max |mu_ab| inside the support.
+//
+// Rows are split over the CPUs this process may run on (std::thread). A row reads its
+// neighbours' fields by index: idx [n, K] with n on padded slots, and for the rows whose
+// neighbours continue past K the further ones in extra [M, K2], found through xrow [n]
+// (-1: none).
+#include <sched.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <limits>
+#include <type_traits>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+enum KernelId { kM4 = 0, kM6 = 1, kWendlandC2 = 2 };
+
+template <typename T, int D>
+inline T ipow(T x) {
+  T out = T(1);
+  for (int i = 0; i < D; ++i) out *= x;
+  return out;
+}
+
+template <typename V>
+struct FD {
+  V f, df;
+};
+
+// max(x, 0) for a scalar or a vector (GCC's vector extensions) of scalars S.
+template <typename S, typename V>
+inline V clip0(V x) {
+  const V zero = x * S(0) - x * S(0);  // zero, of x's type (NaN where x is)
+  return x > S(0) ? x : zero;
+}
+
+// f(q) and f'(q) of the kernel's shape function (jaxsph.kernels), branch-free so that the
+// density's loop runs on whole vectors; zero at and beyond the support. S is the scalar
+// type, V either S or a vector of S.
+template <int KID, int D, typename S, typename V = S>
+inline FD<V> shape(V q) {
+  if constexpr (KID == kM4) {
+    const V t = clip0<S>(S(2) - q);
+    const V inner_f = S(1) - S(1.5) * q * q + S(0.75) * q * q * q;
+    const V inner_df = S(-3) * q + S(2.25) * q * q;
+    const V outer_f = S(0.25) * t * t * t;
+    const V outer_df = S(-0.75) * t * t;
+    return {q < S(1) ? inner_f : outer_f, q < S(1) ? inner_df : outer_df};
+  } else if constexpr (KID == kM6) {
+    const V a = clip0<S>(S(3) - q), b = clip0<S>(S(2) - q), c = clip0<S>(S(1) - q);
+    const V a2 = a * a, b2 = b * b, c2 = c * c;
+    return {a2 * a2 * a - S(6) * b2 * b2 * b + S(15) * c2 * c2 * c,
+            S(-5) * a2 * a2 + S(30) * b2 * b2 - S(75) * c2 * c2};
+  } else {
+    const V s = clip0<S>(S(1) - S(0.5) * q);
+    if constexpr (D == 1) return {s * s * s * (S(1) + S(1.5) * q), S(-3) * q * s * s};
+    else return {s * s * s * s * (S(1) + S(2) * q), S(-5) * q * s * s * s};
+  }
+}
+
+// f'(q)/q, finite at q = 0; inv_q is 1/q where q > 0 (anything where q == 0).
+template <int KID, int D, typename T>
+inline T df_over_q(T q, T inv_q) {
+  if constexpr (KID == kM4) {
+    T t = clip0<T>(T(2) - q);
+    return q < T(1) ? T(-3) + T(2.25) * q : T(-0.75) * t * t * inv_q;
+  } else if constexpr (KID == kM6) {
+    return q < T(1) ? T(-120) + T(120) * q * q - T(50) * q * q * q
+                    : shape<KID, D, T>(q).df * inv_q;
+  } else {
+    T s = clip0<T>(T(1) - T(0.5) * q);
+    if constexpr (D == 1) return T(-3) * s * s;
+    else return T(-5) * s * s * s;
+  }
+}
+
+// r_a - r_b, minimum image on periodic axes, taken from the lower index to the higher one
+// and negated for the other order, so that d_ba == -d_ab bit for bit (as jaxsph.pairs).
+template <typename T, int D>
+struct Geometry {
+  T box[3];
+  T inv_box[3];
+  int periodic[3];
+
+  inline void displacement(const T* xa, const T* xb, bool a_lower, T* d) const {
+    const T* lo = a_lower ? xa : xb;
+    const T* hi = a_lower ? xb : xa;
+    for (int k = 0; k < D; ++k) {
+      T v = lo[k] - hi[k];
+      // the wrap changes nothing (floor gives 0) where |v| < L/2: most pairs skip it
+      if (periodic[k] && std::fabs(v) >= T(0.5) * box[k])
+        v -= box[k] * std::floor(v * inv_box[k] + T(0.5));
+      d[k] = a_lower ? v : -v;
+    }
+  }
+};
+
+int allowed_cpus() {
+  const char* env = std::getenv("JAXSPH_NATIVE_THREADS");
+  if (env != nullptr && std::atoi(env) > 0) return std::atoi(env);
+  cpu_set_t set;
+  if (sched_getaffinity(0, sizeof(set), &set) == 0) return std::max(1, CPU_COUNT(&set));
+  return std::max(1u, std::thread::hardware_concurrency());
+}
+
+template <typename F>
+void parallel_rows(int64_t n, F&& body) {
+  int threads = static_cast<int>(std::min<int64_t>(allowed_cpus(), std::max<int64_t>(1, n / 256)));
+  if (threads <= 1) {
+    body(int64_t(0), n);
+    return;
+  }
+  std::vector<std::thread> pool;
+  int64_t per = (n + threads - 1) / threads;
+  for (int t = 1; t < threads; ++t) {
+    int64_t lo = t * per, hi = std::min(n, lo + per);
+    if (lo < hi) pool.emplace_back([&body, lo, hi] { body(lo, hi); });
+  }
+  body(int64_t(0), std::min(n, per));
+  for (auto& th : pool) th.join();
+}
+
+struct Lists {
+  const int32_t* idx;
+  int64_t K;
+  const int32_t* xrow;
+  const int32_t* extra;
+  int64_t K2;
+  int64_t n;
+
+  // The slots of a row up to its last listed neighbour (the list keeps a row's neighbours
+  // first; a padded slot before the last one is still skipped, by its mask).
+  static inline int64_t used(const int32_t* row, int64_t width, int64_t n) {
+    int64_t cnt = width;
+    while (cnt > 0 && row[cnt - 1] >= n) --cnt;
+    return cnt;
+  }
+
+  // Calls fn(slots, count) for each segment of row a's slots: its K, then its further ones.
+  template <typename F>
+  inline void segments(int64_t a, F&& fn) const {
+    const int32_t* row = idx + a * K;
+    fn(row, used(row, K, n));
+    int32_t xr = xrow[a];
+    if (xr >= 0) {
+      const int32_t* more = extra + int64_t(xr) * K2;
+      fn(more, used(more, K2, n));
+    }
+  }
+};
+
+// One vector of 32 bytes (AVX2 where the CPU has it): 4 doubles or 8 floats. Rows are
+// padded to a multiple of kPad pairs, a whole number of vectors of either.
+constexpr int kPad = 8;
+typedef double v4d __attribute__((vector_size(32)));
+typedef float v8f __attribute__((vector_size(32)));
+template <typename T>
+struct Lanes;
+template <>
+struct Lanes<double> {
+  using type = v4d;
+  static constexpr int count = 4;
+};
+template <>
+struct Lanes<float> {
+  using type = v8f;
+  static constexpr int count = 8;
+};
+
+template <typename T>
+inline T lane_sum(typename Lanes<T>::type v) {
+  T out = T(0);
+  for (int l = 0; l < Lanes<T>::count; ++l) out += v[l];
+  return out;
+}
+
+// (sum m f(q), sum m (d f(q) + q f'(q))) over cnt pairs (a multiple of kPad), q = r / h,
+// one vector at a time (GCC's vector extensions).
+template <int KID, int D, typename T>
+inline void own_sums(const T* __restrict r, const T* __restrict m, int64_t cnt, T ih, T& sw_out,
+                     T& sdh_out) {
+  using V = typename Lanes<T>::type;
+  V sw = {}, sdh = {};
+  for (int64_t s = 0; s < cnt; s += Lanes<T>::count) {
+    V rv, mv;
+    std::memcpy(&rv, r + s, sizeof(V));
+    std::memcpy(&mv, m + s, sizeof(V));
+    const V q = rv * ih;
+    const FD<V> k = shape<KID, D, T, V>(q);
+    sw += mv * k.f;
+    sdh += mv * (T(D) * k.f + q * k.df);
+  }
+  sw_out = lane_sum<T>(sw);
+  sdh_out = lane_sum<T>(sdh);
+}
+
+// The h solve of jaxsph.physics.density for rows [lo, hi): per row, the listed pairs'
+// distances and masses once, then `iterations` Newton steps of
+// g(h) = rho(h) - m (eta / h)^d, each limited to a factor of 2, and the sums at the result.
+template <int KID, int D, typename T>
+void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T* m,
+                  const T* h0, T sigma, T eta, int iterations, T* h_out, T* rho_out,
+                  T* drho_out, T* rel_out, int64_t lo, int64_t hi) {
+  std::vector<T> rs, ms;
+  rs.reserve(256);
+  ms.reserve(256);
+  const T f0 = shape<KID, D, T>(T(0)).f;
+  for (int64_t a = lo; a < hi; ++a) {
+    rs.clear();
+    ms.clear();
+    const T* xa = x + a * D;
+    L.segments(a, [&](const int32_t* slots, int64_t cnt) {
+      const size_t at = rs.size();
+      rs.resize(at + cnt);
+      ms.resize(at + cnt);
+      T* __restrict ro = rs.data() + at;
+      T* __restrict mo = ms.data() + at;
+      // a padded slot reads particle a itself, with no mass: it adds exactly nothing
+      for (int64_t s = 0; s < cnt; ++s) {
+        const int64_t b0 = slots[s];
+        const bool valid = b0 < L.n;
+        const int64_t b = valid ? b0 : a;
+        T d[D];
+        geo.displacement(xa, x + b * D, a < b, d);
+        T r2 = T(0);
+        for (int k = 0; k < D; ++k) r2 += d[k] * d[k];
+        ro[s] = r2;
+        mo[s] = valid ? m[b] : T(0);
+      }
+    });
+    // Padded to whole lanes with pairs of no mass at r = 0 (which add exactly nothing).
+    while (rs.size() % kPad) {
+      rs.push_back(T(0));
+      ms.push_back(T(0));
+    }
+    for (size_t s = 0; s < rs.size(); ++s) rs[s] = std::sqrt(rs[s]);  // NaN stays NaN
+    const T ma = m[a];
+    const int64_t cnt = static_cast<int64_t>(rs.size());
+    // rho = sigma/h^d (m_a f(0) + sum m_b f(q)), drho/dh = -sigma/h^(d+1) (m_a d f(0) +
+    // sum m_b (d f(q) + q f'(q))).
+    auto sums = [&](T h, T& rho, T& drho) {
+      const T ih = T(1) / h;
+      T sw, sdh;
+      own_sums<KID, D, T>(rs.data(), ms.data(), cnt, ih, sw, sdh);
+      const T scale = sigma * ipow<T, D>(ih);
+      rho = scale * (ma * f0 + sw);
+      drho = -scale * ih * (ma * T(D) * f0 + sdh);
+    };
+    auto target = [&](T h) { return ma * ipow<T, D>(eta / h); };
+    T h = h0[a];
+    T rho, drho;
+    for (int it = 0; it < iterations; ++it) {
+      sums(h, rho, drho);
+      const T tg = target(h);
+      const T g = rho - tg;
+      const T dg = drho + T(D) * tg / h;
+      const T step = dg > T(0) ? g / dg : T(0);
+      h = std::min(std::max(h - step, T(0.5) * h), T(2) * h);
+    }
+    sums(h, rho, drho);
+    h_out[a] = h;
+    rho_out[a] = rho;
+    drho_out[a] = drho;
+    rel_out[a] = std::fabs(rho - target(h)) / rho;
+  }
+}
+
+// Per-particle record of the force pass: what a row reads of each neighbour, together.
+template <int D>
+struct Rec {
+  static constexpr int X = 0, V = D, H = 2 * D, IH = 2 * D + 1, PA = 2 * D + 2, C = 2 * D + 3,
+                       RHO = 2 * D + 4, M = 2 * D + 5, G = 2 * D + 6;
+  static constexpr int SIZE = ((2 * D + 7) + 3) / 4 * 4;
+};
+
+// The neighbour side of a row's pairs inside either support, one array per field (the
+// force pass's phase 1 fills it, phase 2 reads it a vector at a time).
+template <typename T>
+struct PairFields {
+  enum { DX, DY, DZ, R2, H, IH, G, VX, VY, VZ, M, PA, C, RHO, COUNT };
+  std::vector<T> data;
+  int64_t stride = 0;
+
+  void reserve(int64_t most) {
+    const int64_t want = (most + kPad) / kPad * kPad;
+    if (want > stride) {
+      stride = want;
+      data.assign(static_cast<size_t>(COUNT * stride), T(0));
+    }
+  }
+  T* operator[](int field) { return data.data() + field * stride; }
+};
+
+// The grad-h force pass of jaxsph.physics.forces for rows [lo, hi). Per row, phase 1 takes
+// the listed neighbours inside either support (the row's own fields, the neighbours'
+// fields copied out of their records into PairFields); phase 2 evaluates their terms
+// a vector of pairs at a time, with no gather and no branch. Measured here on the 32^3 box
+// (f64, one CPU): 57 ms with phase 2 pair by pair, 65 ms for one branch-free loop over
+// every slot, 72 ms for that loop vectorised with AVX2 gathers of the records.
+template <int KID, int D, typename T>
+void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T support,
+                bool viscosity, T alpha, T beta, T* accel, T* dedt, T* mu_max, int64_t lo,
+                int64_t hi) {
+  using R = Rec<D>;
+  using V = typename Lanes<T>::type;
+  using F = PairFields<T>;
+  const T grow = T(1) + T(16) * std::numeric_limits<T>::epsilon();
+  const T visc = viscosity ? T(1) : T(0);
+  F pf;
+  for (int64_t a = lo; a < hi; ++a) {
+    const T* ra = rec + a * R::SIZE;
+    const T ha = ra[R::H], iha = ra[R::IH], pa_a = ra[R::PA], c_a = ra[R::C],
+            rho_a = ra[R::RHO], g_a = ra[R::G];
+    pf.reserve(L.K + (L.xrow[a] >= 0 ? L.K2 : 0));
+    T* col[F::COUNT];
+    for (int f = 0; f < F::COUNT; ++f) col[f] = pf[f];
+    int64_t cnt = 0;
+    L.segments(a, [&](const int32_t* slots, int64_t width) {
+      for (int64_t s = 0; s < width; ++s) {
+        const int64_t b = slots[s];
+        if (b >= L.n) continue;
+        const T* rb = rec + b * R::SIZE;
+        T d[3] = {T(0), T(0), T(0)};
+        geo.displacement(ra + R::X, rb + R::X, a < b, d);
+        T r2 = T(0);
+        for (int k = 0; k < D; ++k) r2 += d[k] * d[k];
+        const T hb = rb[R::H];
+        const T reach = support * (ha > hb ? ha : hb);
+        col[F::DX][cnt] = d[0];
+        col[F::DY][cnt] = d[1];
+        col[F::DZ][cnt] = d[2];
+        col[F::R2][cnt] = r2;
+        col[F::H][cnt] = hb;
+        col[F::IH][cnt] = rb[R::IH];
+        col[F::G][cnt] = rb[R::G];
+        col[F::VX][cnt] = rb[R::V];
+        col[F::VY][cnt] = D > 1 ? rb[R::V + (D > 1 ? 1 : 0)] : T(0);
+        col[F::VZ][cnt] = D > 2 ? rb[R::V + (D > 2 ? 2 : 0)] : T(0);
+        col[F::M][cnt] = rb[R::M];
+        col[F::PA][cnt] = rb[R::PA];
+        col[F::C][cnt] = rb[R::C];
+        col[F::RHO][cnt] = rb[R::RHO];
+        // outside both supports every term is zero; a NaN distance is kept
+        cnt += !(r2 > reach * reach * grow);
+      }
+    });
+    // Padded to whole lanes with massless copies of the row at r = 0: exactly nothing.
+    for (; cnt % kPad; ++cnt) {
+      for (int f = 0; f < F::COUNT; ++f) col[f][cnt] = T(0);
+      col[F::H][cnt] = ha;
+      col[F::IH][cnt] = iha;
+      col[F::G][cnt] = g_a;
+      col[F::RHO][cnt] = rho_a;
+    }
+    T va[3] = {T(0), T(0), T(0)};
+    for (int k = 0; k < D; ++k) va[k] = ra[R::V + k];
+    const V zero = {};
+    V ax = zero, ay = zero, az = zero, de = zero, mu_top = zero;
+    auto load = [&](int f, int64_t p) {
+      V out;
+      std::memcpy(&out, col[f] + p, sizeof(V));
+      return out;
+    };
+    constexpr int W = Lanes<T>::count;
+    for (int64_t p = 0; p < cnt; p += W) {
+      const V dx = load(F::DX, p), dy = load(F::DY, p), dz = load(F::DZ, p);
+      const V r2 = load(F::R2, p), hb = load(F::H, p);
+      V r;
+      for (int l = 0; l < W; ++l) r[l] = std::sqrt(r2[l]);
+      const V reach = support * (hb > ha ? hb : ha + zero);
+      const V inv_r = T(1) / (r > T(0) ? r : zero + T(1));
+      const V q_a = r * iha, q_b = r * load(F::IH, p);
+      V dfa, dfb;
+      if constexpr (KID == kM4) {
+        const V ta = clip0<T>(T(2) - q_a), tb = clip0<T>(T(2) - q_b);
+        dfa = q_a < T(1) ? T(-3) + T(2.25) * q_a : T(-0.75) * ta * ta * (ha * inv_r);
+        dfb = q_b < T(1) ? T(-3) + T(2.25) * q_b : T(-0.75) * tb * tb * (hb * inv_r);
+      } else {
+        for (int l = 0; l < W; ++l) {
+          dfa[l] = df_over_q<KID, D, T>(q_a[l], ha * inv_r[l]);
+          dfb[l] = df_over_q<KID, D, T>(q_b[l], hb[l] * inv_r[l]);
+        }
+      }
+      const V f_a = g_a * dfa;
+      const V f_b = load(F::G, p) * dfb;
+      V vr = (va[0] - load(F::VX, p)) * dx;
+      if constexpr (D > 1) vr += (va[1] - load(F::VY, p)) * dy;
+      if constexpr (D > 2) vr += (va[2] - load(F::VZ, p)) * dz;
+      const V mb = load(F::M, p);
+      const V f_bar = T(0.5) * (f_a + f_b);
+      const V h_bar = T(0.5) * (ha + hb);
+      const V mu = h_bar * vr / (r2 + T(0.01) * h_bar * h_bar);
+      const V c_bar = T(0.5) * (c_a + load(F::C, p));
+      const V rho_bar = T(0.5) * (rho_a + load(F::RHO, p));
+      const V pi_raw = (-alpha * c_bar * mu + beta * mu * mu) / rho_bar;
+      const V pi = vr < T(0) ? pi_raw * visc : zero;
+      const V coef = mb * (pa_a * f_a + load(F::PA, p) * f_b) + mb * pi * f_bar;
+      de += pa_a * mb * f_a * vr + T(0.5) * mb * pi * f_bar * vr;
+      ax -= coef * dx;
+      ay -= coef * dy;
+      az -= coef * dz;
+      const V amu_raw = (mu < T(0) ? -mu : mu) * visc;
+      const V amu = r < reach ? amu_raw : zero;
+      mu_top = (amu > mu_top) | (amu != amu) ? amu : mu_top;  // a NaN mu is kept
+    }
+    const T out[3] = {lane_sum<T>(ax), lane_sum<T>(ay), lane_sum<T>(az)};
+    for (int k = 0; k < D; ++k) accel[a * D + k] = out[k];
+    dedt[a] = lane_sum<T>(de);
+    T top = T(0);
+    for (int l = 0; l < W; ++l)
+      top = (mu_top[l] > top || mu_top[l] != mu_top[l]) ? mu_top[l] : top;
+    mu_max[a] = top;
+  }
+}
+
+template <int KID, int D, typename T>
+void fill_records(const T* x, const T* v, const T* m, const T* h, const T* rho, const T* pa,
+                  const T* c, T sigma, T* rec, int64_t lo, int64_t hi) {
+  using R = Rec<D>;
+  for (int64_t a = lo; a < hi; ++a) {
+    T* out = rec + a * R::SIZE;
+    for (int k = 0; k < D; ++k) {
+      out[R::X + k] = x[a * D + k];
+      out[R::V + k] = v[a * D + k];
+    }
+    const T ih = T(1) / h[a];
+    out[R::H] = h[a];
+    out[R::IH] = ih;
+    out[R::PA] = pa[a];
+    out[R::C] = c[a];
+    out[R::RHO] = rho[a];
+    out[R::M] = m[a];
+    out[R::G] = sigma * ipow<T, D + 2>(ih);  // (1/r) dW/dr = G f'(q)/q
+    for (int k = 2 * D + 7; k < R::SIZE; ++k) out[k] = T(0);
+  }
+}
+
+template <typename T, int D>
+Geometry<T, D> make_geometry(const T* box, int64_t mask) {
+  Geometry<T, D> g{};
+  for (int k = 0; k < D; ++k) {
+    g.box[k] = box[k];
+    g.inv_box[k] = T(1) / box[k];
+    g.periodic[k] = static_cast<int>((mask >> k) & 1);
+  }
+  return g;
+}
+
+Lists make_lists(const int32_t* idx, int64_t n, int64_t K, const int32_t* xrow,
+                 const int32_t* extra, int64_t K2) {
+  return Lists{idx, K, xrow, extra, K2, n};
+}
+
+// Calls fn(kernel tag, dimension tag) for the run's kernel and dimension.
+template <typename F>
+ffi::Error dispatch(int64_t kernel, int64_t dim, F&& fn) {
+  auto by_dim = [&](auto ktag) -> ffi::Error {
+    if (dim == 1) fn(ktag, std::integral_constant<int, 1>{});
+    else if (dim == 2) fn(ktag, std::integral_constant<int, 2>{});
+    else if (dim == 3) fn(ktag, std::integral_constant<int, 3>{});
+    else return ffi::Error::InvalidArgument("dim must be 1, 2 or 3");
+    return ffi::Error::Success();
+  };
+  if (kernel == kM4) return by_dim(std::integral_constant<int, kM4>{});
+  if (kernel == kM6) return by_dim(std::integral_constant<int, kM6>{});
+  if (kernel == kWendlandC2) return by_dim(std::integral_constant<int, kWendlandC2>{});
+  return ffi::Error::InvalidArgument("unknown kernel id");
+}
+
+template <ffi::DataType DT>
+ffi::Error Density(ffi::Buffer<DT> x, ffi::Buffer<DT> m, ffi::Buffer<DT> h0,
+                   ffi::Buffer<ffi::S32> idx, ffi::Buffer<ffi::S32> xrow,
+                   ffi::Buffer<ffi::S32> extra, ffi::Buffer<DT> box, int64_t dim,
+                   int64_t kernel, double sigma, double support, double eta,
+                   int64_t iterations, int64_t periodic, ffi::ResultBuffer<DT> h_out,
+                   ffi::ResultBuffer<DT> rho_out, ffi::ResultBuffer<DT> drho_out,
+                   ffi::ResultBuffer<DT> rel_out) {
+  using T = ffi::NativeType<DT>;
+  auto dims = idx.dimensions();
+  if (dims.size() != 2) return ffi::Error::InvalidArgument("idx must be [n, K]");
+  const int64_t n = dims[0], K = dims[1];
+  Lists L = make_lists(idx.typed_data(), n, K, xrow.typed_data(), extra.typed_data(),
+                       extra.dimensions()[1]);
+  (void)support;
+  return dispatch(kernel, dim, [&](auto ktag, auto dtag) {
+    constexpr int KID = decltype(ktag)::value, D = decltype(dtag)::value;
+    auto geo = make_geometry<T, D>(box.typed_data(), periodic);
+    parallel_rows(n, [&](int64_t lo, int64_t hi) {
+      density_rows<KID, D, T>(L, geo, x.typed_data(), m.typed_data(), h0.typed_data(),
+                              T(sigma), T(eta), static_cast<int>(iterations),
+                              h_out->typed_data(), rho_out->typed_data(),
+                              drho_out->typed_data(), rel_out->typed_data(), lo, hi);
+    });
+  });
+}
+
+template <ffi::DataType DT>
+ffi::Error Forces(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> m, ffi::Buffer<DT> h,
+                  ffi::Buffer<DT> rho, ffi::Buffer<DT> pa, ffi::Buffer<DT> c,
+                  ffi::Buffer<ffi::S32> idx, ffi::Buffer<ffi::S32> xrow,
+                  ffi::Buffer<ffi::S32> extra, ffi::Buffer<DT> box, ffi::Buffer<DT> alpha,
+                  ffi::Buffer<DT> beta, int64_t dim, int64_t kernel, double sigma,
+                  double support, int64_t periodic, int64_t viscosity,
+                  ffi::ResultBuffer<DT> accel, ffi::ResultBuffer<DT> dedt,
+                  ffi::ResultBuffer<DT> mu_max) {
+  using T = ffi::NativeType<DT>;
+  auto dims = idx.dimensions();
+  if (dims.size() != 2) return ffi::Error::InvalidArgument("idx must be [n, K]");
+  const int64_t n = dims[0], K = dims[1];
+  Lists L = make_lists(idx.typed_data(), n, K, xrow.typed_data(), extra.typed_data(),
+                       extra.dimensions()[1]);
+  const T a_v = alpha.typed_data()[0], b_v = beta.typed_data()[0];
+  return dispatch(kernel, dim, [&](auto ktag, auto dtag) {
+    constexpr int KID = decltype(ktag)::value, D = decltype(dtag)::value;
+    auto geo = make_geometry<T, D>(box.typed_data(), periodic);
+    std::vector<T> rec(static_cast<size_t>(n) * Rec<D>::SIZE);
+    parallel_rows(n, [&](int64_t lo, int64_t hi) {
+      fill_records<KID, D, T>(x.typed_data(), v.typed_data(), m.typed_data(), h.typed_data(),
+                              rho.typed_data(), pa.typed_data(), c.typed_data(), T(sigma),
+                              rec.data(), lo, hi);
+    });
+    parallel_rows(n, [&](int64_t lo, int64_t hi) {
+      force_rows<KID, D, T>(L, geo, rec.data(), T(support), viscosity != 0, a_v, b_v,
+                            accel->typed_data(), dedt->typed_data(), mu_max->typed_data(),
+                            lo, hi);
+    });
+  });
+}
+
+}  // namespace
+
+#define JAXSPH_DENSITY(NAME, DT)                                                         \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Density<DT>,                                      \
+                                ffi::Ffi::Bind()                                        \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Attr<int64_t>("dim")                               \
+                                    .Attr<int64_t>("kernel")                            \
+                                    .Attr<double>("sigma")                              \
+                                    .Attr<double>("support")                            \
+                                    .Attr<double>("eta")                                \
+                                    .Attr<int64_t>("iterations")                        \
+                                    .Attr<int64_t>("periodic")                          \
+                                    .Ret<ffi::Buffer<DT>>()                             \
+                                    .Ret<ffi::Buffer<DT>>()                             \
+                                    .Ret<ffi::Buffer<DT>>()                             \
+                                    .Ret<ffi::Buffer<DT>>())
+
+#define JAXSPH_FORCES(NAME, DT)                                                          \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Forces<DT>,                                       \
+                                ffi::Ffi::Bind()                                        \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Attr<int64_t>("dim")                               \
+                                    .Attr<int64_t>("kernel")                            \
+                                    .Attr<double>("sigma")                              \
+                                    .Attr<double>("support")                            \
+                                    .Attr<int64_t>("periodic")                          \
+                                    .Attr<int64_t>("viscosity")                         \
+                                    .Ret<ffi::Buffer<DT>>()                             \
+                                    .Ret<ffi::Buffer<DT>>()                             \
+                                    .Ret<ffi::Buffer<DT>>())
+
+JAXSPH_DENSITY(jaxsph_density_f64, ffi::F64);
+JAXSPH_DENSITY(jaxsph_density_f32, ffi::F32);
+JAXSPH_FORCES(jaxsph_forces_f64, ffi::F64);
+JAXSPH_FORCES(jaxsph_forces_f32, ffi::F32);
