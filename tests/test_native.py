@@ -1,0 +1,216 @@
+"""The native pair kernels (jaxsph.native, Physics(pair_kernels="native")) against the
+jax.numpy passes: the same CALCFORCE to round-off, the same runs, the same gradients."""
+
+import dataclasses
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsph
+from jaxsph import native
+from jaxsph.physics.forces import calcforce
+
+OK, WHY = native.available()
+pytestmark = pytest.mark.skipif(not OK, reason=f"native pair kernels unavailable: {WHY}")
+
+FIELDS = ("accel", "dedt", "density", "pressure", "sound_speed", "smoothing_length", "omega",
+          "dt", "h_residual")
+
+
+def _state(scene="uniform", noise=0.1, **kw):
+    """A scene's prepared particles, its physics with each pair_kernels, and both lists'
+    searches (the same list). On the uniform lattice the velocities and the internal
+    energies carry noise (10 %): the pressure forces of a lattice at one pressure vanish."""
+    if scene == "uniform":
+        kw.setdefault("velocity_noise", noise)
+    sc = jaxsph.make_scene(scene, **kw)
+    physics = sc.physics
+    params = sc.params.astype(physics.dtype)
+    p, search, nbrs = jaxsph.prepare(sc.particles, params, physics)
+    if scene == "uniform":
+        rng = np.random.default_rng(1)
+        e = p.internal_energy * (1.0 + noise * rng.uniform(-1.0, 1.0, p.n))
+        p = eqx.tree_at(lambda x: x.internal_energy, p, jnp.asarray(e, p.mass.dtype))
+    xla = physics.replace(pair_kernels="xla")
+    nat = physics.replace(pair_kernels="native")
+    return (p, params, nbrs, (xla, dataclasses.replace(search, physics=xla)),
+            (nat, dataclasses.replace(search, physics=nat)))
+
+
+def _forces(p, params, nbrs, which, h_scale=1.01):
+    physics, search = which
+    fn = jax.jit(lambda *a: calcforce(*a, physics, search))
+    return fn(p.position, p.velocity, p.internal_energy, p.mass, p.smoothing_length * h_scale,
+              nbrs, params)
+
+
+def _compare(a, b, tol):
+    for k in FIELDS:
+        x, y = np.asarray(getattr(a, k)), np.asarray(getattr(b, k))
+        scale = max(float(np.max(np.abs(x))), 1e-300)
+        if k == "h_residual":  # a round-off figure where converged: compare it absolutely
+            assert abs(float(x) - float(y)) <= (1e-12 if tol < 1e-9 else 1e-5), (k, x, y)
+            continue
+        err = float(np.max(np.abs(x - y))) / scale
+        assert err <= tol, (k, err)
+    assert int(a.dt_limiter) == int(b.dt_limiter)
+
+
+CASES = {
+    "3-D m4": dict(dim=3, n=8),
+    "3-D m6": dict(dim=3, n=12, kernel="m6"),
+    "3-D wendland_c2": dict(dim=3, n=8, kernel="wendland_c2"),
+    "3-D no viscosity": dict(dim=3, n=8, viscosity=None),
+    "2-D m4": dict(dim=2, n=16),
+    "1-D sod": dict(scene="sod", n=200),
+    "1-D sod open": dict(scene="sod", n=200, boundary="open"),
+    "2-D sedov": dict(scene="sedov", n=24),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_calcforce_matches_the_xla_passes(case):
+    p, params, nbrs, xla, nat = _state(**CASES[case])
+    assert not nat[0].native_unsupported()
+    # h 1 % off the solution: the Newton steps must move it
+    _compare(_forces(p, params, nbrs, xla), _forces(p, params, nbrs, nat), 1e-12)
+
+
+def test_calcforce_matches_in_float32():
+    p, params, nbrs, xla, nat = _state(dim=3, n=8)
+    xla = (xla[0].replace(precision="f32"), dataclasses.replace(xla[1], physics=xla[0].replace(
+        precision="f32")))
+    nat = (nat[0].replace(precision="f32"), dataclasses.replace(nat[1], physics=nat[0].replace(
+        precision="f32")))
+    p = p.astype(jnp.float32)
+    params = params.astype(jnp.float32)
+    a, b = _forces(p, params, nbrs, xla), _forces(p, params, nbrs, nat)
+    assert b.accel.dtype == jnp.float32
+    _compare(a, b, 2e-5)
+
+
+def test_rows_that_continue_past_the_first_block():
+    """A list whose rows continue in the extra block (long rows): the native passes read
+    both blocks, as make_pairs does."""
+    p, params, nbrs, xla, nat = _state(dim=3, n=8)
+    idx = np.asarray(nbrs.idx)
+    n, K = idx.shape
+    cut = 40  # every row has more neighbours than this
+    counts = (idx < n).sum(1)
+    assert counts.min() > cut
+    rows = np.arange(0, n, 3, dtype=np.int32)  # these continue past `cut`
+    head = idx[:, :cut].copy()
+    keep = np.ones(n, bool)
+    keep[rows] = False
+    # rows that do not continue keep only their first `cut` pairs: drop those from the
+    # reference too, by building both from the same shortened list
+    extra = np.full((len(rows), K - cut), n, np.int32)
+    extra[:, :] = idx[rows, cut:]
+    nb = eqx.tree_at(lambda x: (x.idx, x.extra_rows, x.extra_idx), nbrs,
+                     (jnp.asarray(head), jnp.asarray(rows), jnp.asarray(extra)))
+    a, b = _forces(p, params, nb, xla), _forces(p, params, nb, nat)
+    _compare(a, b, 1e-12)
+    # and the extra block matters: without it the densities of its rows differ
+    short = eqx.tree_at(lambda x: (x.idx, x.extra_rows, x.extra_idx), nbrs,
+                        (jnp.asarray(head), jnp.zeros((0,), jnp.int32),
+                         jnp.zeros((0, 0), jnp.int32)))
+    c = _forces(p, params, short, nat)
+    assert float(jnp.max(jnp.abs(c.density[rows] - b.density[rows]))) > 1e-3 * float(
+        jnp.max(b.density))
+
+
+def test_momentum_is_conserved_and_nonfinite_values_propagate():
+    p, params, nbrs, _, nat = _state(dim=3, n=8)
+    d = _forces(p, params, nbrs, nat)
+    total = jnp.sum(p.mass[:, None] * d.accel, axis=0)
+    scale = jnp.sum(p.mass[:, None] * jnp.abs(d.accel), axis=0)
+    assert float(jnp.max(jnp.abs(total) / scale)) < 1e-13
+    bad = eqx.tree_at(lambda x: x.position, p, p.position.at[5, 1].set(jnp.nan))
+    d_bad = _forces(bad, params, nbrs, nat)
+    assert not bool(jnp.all(jnp.isfinite(d_bad.accel)))
+    assert not bool(jnp.all(jnp.isfinite(d_bad.density)))
+
+
+def test_results_do_not_depend_on_the_number_of_threads(monkeypatch):
+    p, params, nbrs, _, nat = _state(dim=3, n=8)
+    monkeypatch.setenv("JAXSPH_NATIVE_THREADS", "1")
+    one = _forces(p, params, nbrs, nat)
+    monkeypatch.setenv("JAXSPH_NATIVE_THREADS", "3")
+    three = _forces(p, params, nbrs, nat)
+    for k in FIELDS:
+        assert np.array_equal(np.asarray(getattr(one, k)), np.asarray(getattr(three, k))), k
+
+
+def test_gradients_are_those_of_the_xla_passes():
+    p, params, nbrs, xla, nat = _state(dim=3, n=8)
+    w = jax.random.normal(jax.random.PRNGKey(0), p.position.shape, p.position.dtype)
+
+    def loss(which):
+        physics, search = which
+
+        def f(prm, x, v):
+            d = calcforce(x, v, p.internal_energy, p.mass, p.smoothing_length, nbrs, prm,
+                          physics, search)
+            return jnp.sum(d.accel * w) + jnp.sum(d.dedt) + d.dt
+        return jax.jit(jax.grad(f, argnums=(0, 1, 2)))
+
+    ga = loss(xla)(params, p.position, p.velocity)
+    gb = loss(nat)(params, p.position, p.velocity)
+    for x, y in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert np.all(np.isfinite(y))
+        assert np.max(np.abs(x - y)) <= 1e-12 * max(np.max(np.abs(x)), 1e-300)
+    assert float(jnp.abs(gb[0].alpha)) > 0  # the gradient reaches alpha
+
+
+def test_vmap_matches_member_by_member():
+    p, params, nbrs, _, nat = _state(dim=3, n=8)
+    physics, search = nat
+    vs = jnp.stack([p.velocity, 0.5 * p.velocity])
+    fn = jax.jit(jax.vmap(lambda v: calcforce(p.position, v, p.internal_energy, p.mass,
+                                              p.smoothing_length, nbrs, params, physics,
+                                              search).accel))
+    both = fn(vs)
+    for i in range(2):
+        one = calcforce(p.position, vs[i], p.internal_energy, p.mass, p.smoothing_length,
+                        nbrs, params, physics, search).accel
+        assert np.array_equal(np.asarray(both[i]), np.asarray(one))
+
+
+def test_a_sod_run_matches_the_xla_passes():
+    out = {pk: jaxsph.run("sod", n=200, t_end=0.1, pair_kernels=pk) for pk in ("xla", "native")}
+    a, b = out["xla"], out["native"]
+    assert a.summary["steps"] == b.summary["steps"]
+    for k in ("position", "velocity", "internal_energy", "smoothing_length"):
+        x = np.asarray(getattr(a.final.particles, k))
+        y = np.asarray(getattr(b.final.particles, k))
+        assert np.max(np.abs(x - y)) <= 1e-10 * np.max(np.abs(x)), k
+    assert abs(a.summary["l1"]["rho"] - b.summary["l1"]["rho"]) < 1e-10
+
+
+def test_unsupported_choices_are_refused_early():
+    with pytest.raises(ValueError, match="pair_kernels must be one of"):
+        jaxsph.Physics(dim=1, box=(1.0,), pair_kernels="cuda")
+    with pytest.raises(ValueError, match="walls"):
+        jaxsph.Physics(dim=1, box=(1.0,), boundary="walls", pair_kernels="native")
+    with pytest.raises(ValueError, match="viscosity_switch 'balsara'"):
+        jaxsph.Physics(dim=2, box=(1.0, 1.0), viscosity_switch="balsara",
+                       pair_kernels="native")
+    with pytest.raises(ValueError, match="formulation 'averaged'"):
+        jaxsph.make_scene("sod", formulation="averaged", pair_kernels="native")
+
+
+def test_a_missing_or_failing_compiler_is_reported(monkeypatch, tmp_path):
+    monkeypatch.setenv("JAXSPH_CACHE", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.raises(native.NativeUnavailable, match="no C\\+\\+ compiler"):
+        native.build()
+    monkeypatch.setenv("CXX", "false")  # a compiler that fails
+    with pytest.raises(native.NativeUnavailable, match="compiling pairs.cc failed"):
+        native.build()
+    assert not list(tmp_path.rglob("*.so"))
+    assert os.environ["CXX"] == "false"
