@@ -655,8 +655,15 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
                 ok = ok & ~flag[jnp.minimum(r, n)][:, None]
             return ok, cand
 
-        counts, idx = _row_chunks(small, n, K, 3 ** dim * grid.capacity,
-                                  search.physics.row_chunk)
+        if search.physics.pair_kernels == "native" and not levels:
+            from . import native
+
+            counts, idx = native.list_rows(position, reach, cl.particle_cell_id,
+                                           cl.id_buffer, grid.capacity, grid.cells, K,
+                                           search.physics)
+        else:
+            counts, idx = _row_chunks(small, n, K, 3 ** dim * grid.capacity,
+                                      search.physics.row_chunk)
         small_rows = small
         if levels:
             # Level of every particle (0: small, j + 1: level j; padding: past all). A row

@@ -214,3 +214,35 @@ def test_a_missing_or_failing_compiler_is_reported(monkeypatch, tmp_path):
         native.build()
     assert not list(tmp_path.rglob("*.so"))
     assert os.environ["CXX"] == "false"
+
+
+@pytest.mark.parametrize("dim,n", [(3, 12), (2, 48)])
+def test_the_native_list_build_gives_the_same_list(dim, n):
+    """The small rows' candidate tests in native code, on jax-md's cell list: the same
+    entries in the same order as the jax.numpy build, on positions moved off the lattice."""
+    p, params, nbrs, xla, nat = _state(dim=dim, n=n)
+    assert xla[1].grid is not None and not xla[1].large
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(np.mod(np.asarray(p.position) + rng.normal(0, 0.3 / n, p.position.shape),
+                           1.0))
+    a = jax.jit(xla[1].build)(x, p.smoothing_length, nbrs)
+    b = jax.jit(nat[1].build)(x, p.smoothing_length, nbrs)
+    assert np.array_equal(np.asarray(a.idx), np.asarray(b.idx))
+    assert np.array_equal(np.asarray(a.counts), np.asarray(b.counts))
+    assert int(a.overflow) == int(b.overflow)
+    assert int(jnp.sum(a.idx < p.n)) > 0 and not np.array_equal(np.asarray(a.idx),
+                                                                 np.asarray(nbrs.idx))
+
+
+def test_a_3d_run_matches_the_xla_passes():
+    """A short 3-D run with list rebuilds (native list build and pair kernels)."""
+    out = {pk: jaxsph.run("uniform", dim=3, n=12, velocity_noise=0.3, t_end=0.05,
+                          pair_kernels=pk) for pk in ("xla", "native")}
+    a, b = out["xla"], out["native"]
+    assert a.summary["steps"] == b.summary["steps"]
+    assert b.summary["neighbors"]["list_builds"] > 2  # rebuilt in the run, natively
+    assert b.summary["neighbors"]["cells"]  # on a cell list
+    for k in ("position", "velocity", "internal_energy", "smoothing_length"):
+        x = np.asarray(getattr(a.final.particles, k))
+        y = np.asarray(getattr(b.final.particles, k))
+        assert np.max(np.abs(x - y)) <= 1e-10 * np.max(np.abs(x)), k

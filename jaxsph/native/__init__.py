@@ -38,7 +38,7 @@ FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-f
          "-pthread")
 KERNEL_IDS = {"m4": 0, "m6": 1, "wendland_c2": 2}
 _TARGETS = ("jaxsph_density_f64", "jaxsph_density_f32", "jaxsph_forces_f64",
-            "jaxsph_forces_f32")
+            "jaxsph_forces_f32", "jaxsph_list_rows_f64", "jaxsph_list_rows_f32")
 
 _lock = threading.Lock()
 _state: dict = {}
@@ -196,3 +196,27 @@ def forces(position, velocity, mass, h, rho, pa, c, idx, xrow, extra, box, alpha
     call = jax.ffi.ffi_call(f"jaxsph_forces_{_suffix(dt)}", shapes, vmap_method="sequential")
     return call(position, velocity, mass, h, rho, pa, c, idx, xrow, extra, box, alpha, beta,
                 viscosity=np.int64(physics.viscosity is not None), **_common(physics))
+
+
+def list_rows(position, reach, cell_id, id_buffer, capacity: int, cells, K: int, physics):
+    """The neighbour list's small rows from jax-md's cell list (``cell_id [n, gdim]``,
+    ``id_buffer``): ``(counts [n], idx [n, K])``, each row's listed pairs (candidates within
+    ``max(R_a, R_b)``) in the order of :func:`jaxsph.neighbors._row_chunks`, the first K of
+    them, ``n`` past its count."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    load()
+    n, dim = position.shape
+    gdim = cell_id.shape[1]
+    cells = tuple(int(c) for c in cells) + (1,) * (3 - len(cells))
+    shapes = (jax.ShapeDtypeStruct((n,), jnp.int32), jax.ShapeDtypeStruct((n, K), jnp.int32))
+    call = jax.ffi.ffi_call(f"jaxsph_list_rows_{_suffix(position.dtype)}", shapes,
+                            vmap_method="sequential")
+    return call(position, reach.astype(position.dtype), cell_id.astype(jnp.int32),
+                id_buffer.reshape(-1).astype(jnp.int32),
+                jnp.asarray(physics.box, position.dtype), dim=np.int64(dim),
+                gdim=np.int64(gdim), cells0=np.int64(cells[0]), cells1=np.int64(cells[1]),
+                cells2=np.int64(cells[2]), capacity=np.int64(capacity),
+                periodic=np.int64(_periodic_mask(physics)))

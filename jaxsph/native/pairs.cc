@@ -547,6 +547,98 @@ ffi::Error Forces(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> m, ffi::
   });
 }
 
+// jax_md.space.periodic_displacement on one axis: mod(d + L/2, L) - L/2, with jnp.mod's
+// sign convention (the remainder takes the sign of L).
+template <typename T>
+inline T min_image_jaxmd(T d, T L) {
+  const T t = d + L * T(0.5);
+  if (t >= T(0) && t < L) return t - T(0.5) * L;  // fmod(t, L) is t itself: skip it
+  T v = std::fmod(t, L);
+  if (v != T(0) && ((v < T(0)) != (L < T(0)))) v += L;
+  return v - T(0.5) * L;
+}
+
+// The list's small rows (jaxsph.neighbors._build): every particle's candidates are the
+// particles of the 3^dim cells around its own in jax-md's cell list, in the order the
+// jax.numpy build takes them (cell shifts with the last axis fastest, then the cell's
+// slots); a candidate is listed where it lies within max(R_a, R_b) (and is not a itself).
+// Writes each row's count of listed pairs and its first K of them (n past the count).
+template <typename T>
+void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t* ids,
+               const T* box, int dim, int gdim, const int64_t* cells, int64_t capacity,
+               int periodic, int64_t n, int64_t K, int32_t* counts, int32_t* idx, int64_t lo,
+               int64_t hi) {
+  int shifts[27][3];
+  int ns = 1;
+  for (int k = 0; k < dim; ++k) ns *= 3;
+  for (int s = 0; s < ns; ++s) {
+    int rest = s;
+    for (int k = gdim - 1; k >= 0; --k) {  // the last axis fastest (meshgrid "ij")
+      if (k < dim) {
+        shifts[s][k] = rest % 3 - 1;
+        rest /= 3;
+      } else {
+        shifts[s][k] = 0;
+      }
+    }
+  }
+  int64_t mult[3] = {1, cells[0], cells[0] * (gdim > 1 ? cells[1] : 1)};
+  for (int64_t a = lo; a < hi; ++a) {
+    int32_t* row = idx + a * K;
+    int64_t cnt = 0;
+    const T ra = reach[a];
+    for (int s = 0; s < ns; ++s) {
+      int64_t flat = 0;
+      for (int k = 0; k < gdim; ++k) {
+        int64_t c = (int64_t(cell_id[a * gdim + k]) + shifts[s][k]) % cells[k];
+        if (c < 0) c += cells[k];
+        flat += c * mult[k];
+      }
+      const int32_t* slot = ids + flat * capacity;
+      for (int64_t j = 0; j < capacity; ++j) {
+        const int64_t b = slot[j];
+        if (b >= n || b == a) continue;
+        T r2 = T(0);
+        for (int k = 0; k < dim; ++k) {
+          T d = x[a * dim + k] - x[b * dim + k];
+          if ((periodic >> k) & 1) d = min_image_jaxmd(d, box[k]);
+          r2 += d * d;
+        }
+        const T rb = reach[b];
+        const T lim = ra > rb ? ra : rb;
+        if (r2 < lim * lim) {
+          if (cnt < K) row[cnt] = static_cast<int32_t>(b);
+          ++cnt;
+        }
+      }
+    }
+    for (int64_t j = cnt; j < K; ++j) row[j] = static_cast<int32_t>(n);
+    counts[a] = static_cast<int32_t>(cnt);
+  }
+}
+
+template <ffi::DataType DT>
+ffi::Error ListRows(ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S32> cell_id,
+                    ffi::Buffer<ffi::S32> ids, ffi::Buffer<DT> box, int64_t dim, int64_t gdim,
+                    int64_t cells0, int64_t cells1, int64_t cells2, int64_t capacity,
+                    int64_t periodic, ffi::ResultBuffer<ffi::S32> counts,
+                    ffi::ResultBuffer<ffi::S32> idx) {
+  using T = ffi::NativeType<DT>;
+  const int64_t n = reach.dimensions()[0];
+  auto odims = idx->dimensions();
+  const int64_t K = odims[1];
+  if (dim < 1 || dim > 3 || gdim < dim || gdim > 3)
+    return ffi::Error::InvalidArgument("bad grid dimensions");
+  const int64_t cells[3] = {cells0, cells1, cells2};
+  parallel_rows(n, [&](int64_t lo, int64_t hi) {
+    list_rows<T>(x.typed_data(), reach.typed_data(), cell_id.typed_data(), ids.typed_data(),
+                 box.typed_data(), static_cast<int>(dim), static_cast<int>(gdim), cells,
+                 capacity, static_cast<int>(periodic), n, K, counts->typed_data(),
+                 idx->typed_data(), lo, hi);
+  });
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define JAXSPH_DENSITY(NAME, DT)                                                         \
@@ -601,3 +693,24 @@ JAXSPH_DENSITY(jaxsph_density_f64, ffi::F64);
 JAXSPH_DENSITY(jaxsph_density_f32, ffi::F32);
 JAXSPH_FORCES(jaxsph_forces_f64, ffi::F64);
 JAXSPH_FORCES(jaxsph_forces_f32, ffi::F32);
+
+#define JAXSPH_LIST(NAME, DT)                                                            \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, ListRows<DT>,                                     \
+                                ffi::Ffi::Bind()                                        \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                       \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Attr<int64_t>("dim")                               \
+                                    .Attr<int64_t>("gdim")                              \
+                                    .Attr<int64_t>("cells0")                            \
+                                    .Attr<int64_t>("cells1")                            \
+                                    .Attr<int64_t>("cells2")                            \
+                                    .Attr<int64_t>("capacity")                          \
+                                    .Attr<int64_t>("periodic")                          \
+                                    .Ret<ffi::Buffer<ffi::S32>>()                       \
+                                    .Ret<ffi::Buffer<ffi::S32>>())
+
+JAXSPH_LIST(jaxsph_list_rows_f64, ffi::F64);
+JAXSPH_LIST(jaxsph_list_rows_f32, ffi::F32);
