@@ -15,6 +15,8 @@ from jaxsph import native
 from jaxsph.physics.forces import calcforce
 
 OK, WHY = native.available()
+if os.environ.get("CI") and not OK:  # CI machines have a compiler: build or fail loudly
+    raise RuntimeError(f"native pair kernels unavailable under CI: {WHY}")
 pytestmark = pytest.mark.skipif(not OK, reason=f"native pair kernels unavailable: {WHY}")
 
 FIELDS = ("accel", "dedt", "density", "pressure", "sound_speed", "smoothing_length", "omega",
