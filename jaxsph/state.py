@@ -166,9 +166,12 @@ class Physics:
             XLA's foreign function interface, :mod:`jaxsph.native`; the default physics
             only: grad-h with adaptive h, the Monaghan viscosity or none, kernel gradients,
             no switch, no conductivity, periodic or open axes, no walls). The native
-            passes skip the list's padded slots and the pairs outside both supports; they
-            agree with "xla" to round-off, and their reverse-mode derivatives are those of
-            "xla" (a custom VJP).
+            passes skip the list's padded slots and the pairs outside both supports, and
+            the list's small rows are built natively on jax-md's cell list (the same
+            list). They agree with "xla" to round-off, and their reverse-mode derivatives
+            are those of "xla" (a custom VJP). The C++ source compiles on first use (a
+            C++ compiler is needed). Under ``vmap`` the members run one after another,
+            so batched ensembles keep "xla".
         row_chunk: the passes over the real pairs run this many particles (rows) at a time
             where there are more and the list holds at least 2^20 slots
             (:class:`jaxsph.pairs.RowChunks`, :data:`jaxsph.pairs.CHUNK_SLOTS`; 0: all rows

@@ -101,28 +101,20 @@ def test_rows_that_continue_past_the_first_block():
     p, params, nbrs, xla, nat = _state(dim=3, n=8)
     idx = np.asarray(nbrs.idx)
     n, K = idx.shape
-    cut = 40  # every row has more neighbours than this
     counts = (idx < n).sum(1)
-    assert counts.min() > cut
-    rows = np.arange(0, n, 3, dtype=np.int32)  # these continue past `cut`
-    head = idx[:, :cut].copy()
-    keep = np.ones(n, bool)
-    keep[rows] = False
-    # rows that do not continue keep only their first `cut` pairs: drop those from the
-    # reference too, by building both from the same shortened list
-    extra = np.full((len(rows), K - cut), n, np.int32)
-    extra[:, :] = idx[rows, cut:]
+    cut = int(counts.min()) - 10  # every row continues past `cut`
+    rows = np.arange(n, dtype=np.int32)
     nb = eqx.tree_at(lambda x: (x.idx, x.extra_rows, x.extra_idx), nbrs,
-                     (jnp.asarray(head), jnp.asarray(rows), jnp.asarray(extra)))
+                     (jnp.asarray(idx[:, :cut]), jnp.asarray(rows), jnp.asarray(idx[:, cut:])))
     a, b = _forces(p, params, nb, xla), _forces(p, params, nb, nat)
     _compare(a, b, 1e-12)
-    # and the extra block matters: without it the densities of its rows differ
+    _compare(_forces(p, params, nbrs, nat), b, 1e-12)  # the same pairs as the whole list
+    # and the extra block matters: without it the densities differ
     short = eqx.tree_at(lambda x: (x.idx, x.extra_rows, x.extra_idx), nbrs,
-                        (jnp.asarray(head), jnp.zeros((0,), jnp.int32),
+                        (jnp.asarray(idx[:, :cut]), jnp.zeros((0,), jnp.int32),
                          jnp.zeros((0, 0), jnp.int32)))
     c = _forces(p, params, short, nat)
-    assert float(jnp.max(jnp.abs(c.density[rows] - b.density[rows]))) > 1e-3 * float(
-        jnp.max(b.density))
+    assert float(jnp.max(jnp.abs(c.density - b.density))) > 1e-3 * float(jnp.max(b.density))
 
 
 def test_momentum_is_conserved_and_nonfinite_values_propagate():
@@ -236,6 +228,7 @@ def test_the_native_list_build_gives_the_same_list(dim, n):
                                                                  np.asarray(nbrs.idx))
 
 
+@pytest.mark.slow
 def test_a_3d_run_matches_the_xla_passes():
     """A short 3-D run with list rebuilds (native list build and pair kernels)."""
     out = {pk: jaxsph.run("uniform", dim=3, n=12, velocity_noise=0.3, t_end=0.05,

@@ -1,24 +1,36 @@
-"""Native pair kernels: the density and force passes as compiled loops (``pairs.cc``).
+"""Native pair kernels: the density and force passes, and the list's candidate tests, as
+compiled loops (``pairs.cc``).
 
-``Physics(pair_kernels="native")`` evaluates the two passes over the real pairs of CALCFORCE
-(the adaptive-h solve with its density sums, and the pressure, viscosity and compression
-terms) in C++, called from the step's compiled program through XLA's foreign function
-interface (``jax.ffi``). Each particle is a row: its loop reads the neighbours' fields by
-index, straight from the neighbour list, and skips the padded slots and the listed pairs
-outside both supports, which the ``jax.numpy`` passes evaluate in full. The rows are
-split over the CPUs the process may run on (``JAXSPH_NATIVE_THREADS`` sets the number).
+``Physics(pair_kernels="native")`` evaluates the passes over the real pairs of CALCFORCE in
+C++, called from the step's compiled program through XLA's foreign function interface
+(``jax.ffi``):
+
+- the h solve (:func:`density`): each particle's listed pairs once, then its Newton steps
+  on them, a vector of pairs at a time;
+- the force pass (:func:`forces`): the pressure terms of the grad-h formulation, the
+  Monaghan viscosity and the compression work; per particle, its neighbours inside either
+  support first (their fields copied out together), then their terms a vector at a time;
+- the list's build (:func:`list_rows`, used by :meth:`jaxsph.neighbors.NeighborSearch.build`
+  where the list has no large-reach set): the candidate tests of each particle's 3^dim
+  cells in jax-md's cell list, cell by cell. The list is the one the ``jax.numpy`` build
+  makes, entry for entry.
+
+The passes skip the list's padded slots and the pairs outside both supports, which the
+``jax.numpy`` passes evaluate in full. The work is split over the CPUs the process may run
+on (``JAXSPH_NATIVE_THREADS`` sets the number).
 
 The formulas are those of :mod:`jaxsph.physics.density` and :mod:`jaxsph.physics.forces`;
 the sums run in another order, so the results agree with the ``jax.numpy`` passes to
 round-off. Reverse-mode derivatives (``jax.grad``) are the ``jax.numpy`` passes' own: the
 native CALCFORCE is a ``jax.custom_vjp`` whose backward pass differentiates the ``jax.numpy``
 CALCFORCE at the same inputs (:func:`jaxsph.physics.forces.calcforce`). Forward mode
-(``jax.jvp``) is not defined for it.
+(``jax.jvp``) is not defined for it. Under ``vmap`` the members run one after another.
 
 The source is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``)
 against the XLA headers that jaxlib ships, into ``<cache>/native/`` (:mod:`jaxsph.cache`),
 named by a hash of the source, the flags, the compiler, the CPU and jaxlib; later processes
-load that file. :func:`available` says whether it can be built here, and why not.
+load that file (the first build takes about 10 s). :func:`available` says whether it can be
+built here, and why not.
 """
 
 from __future__ import annotations

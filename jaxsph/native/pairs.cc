@@ -24,6 +24,11 @@
 #include <cstring>
 #include <limits>
 #include <type_traits>
+#include <utility>
+
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
 #include <thread>
 #include <vector>
 
@@ -123,9 +128,12 @@ int allowed_cpus() {
   return std::max(1u, std::thread::hardware_concurrency());
 }
 
+// Calls body(lo, hi) on contiguous ranges of [0, n), one per thread, each of at least
+// `grain` items where there are enough.
 template <typename F>
-void parallel_rows(int64_t n, F&& body) {
-  int threads = static_cast<int>(std::min<int64_t>(allowed_cpus(), std::max<int64_t>(1, n / 256)));
+void parallel_rows(int64_t n, F&& body, int64_t grain = 256) {
+  int threads = static_cast<int>(
+      std::min<int64_t>(allowed_cpus(), std::max<int64_t>(1, n / grain)));
   if (threads <= 1) {
     body(int64_t(0), n);
     return;
@@ -186,6 +194,38 @@ struct Lanes<float> {
   using type = v8f;
   static constexpr int count = 8;
 };
+
+// Whether any lane of a comparison's mask is set (one instruction with AVX2).
+template <typename M>
+inline bool any_lane(M m) {
+#if defined(__AVX2__)
+  if constexpr (sizeof(M) == 32) return !_mm256_testz_si256((__m256i)m, (__m256i)m);
+#endif
+  bool any = false;
+  for (size_t l = 0; l < sizeof(M) / sizeof(m[0]); ++l) any |= m[l] != 0;
+  return any;
+}
+
+// The set lanes of a comparison's mask as bits (lane l: bit l).
+template <typename M>
+inline unsigned lane_bits(M m) {
+#if defined(__AVX2__)
+  if constexpr (sizeof(M) == 32 && sizeof(m[0]) == 8)
+    return static_cast<unsigned>(_mm256_movemask_pd((__m256d)m));
+  if constexpr (sizeof(M) == 32 && sizeof(m[0]) == 4)
+    return static_cast<unsigned>(_mm256_movemask_ps((__m256)m));
+#endif
+  unsigned bits = 0;
+  for (size_t l = 0; l < sizeof(M) / sizeof(m[0]); ++l) bits |= unsigned(m[l] != 0) << l;
+  return bits;
+}
+
+// The vector of field f of the records rb[0..W-1], built in registers.
+template <typename T, size_t... I>
+inline typename Lanes<T>::type gather_field(const T* const* rb, int f,
+                                            std::index_sequence<I...>) {
+  return typename Lanes<T>::type{rb[I][f]...};
+}
 
 template <typename T>
 inline T lane_sum(typename Lanes<T>::type v) {
@@ -293,103 +333,96 @@ struct Rec {
   static constexpr int SIZE = ((2 * D + 7) + 3) / 4 * 4;
 };
 
-// The neighbour side of a row's pairs inside either support, one array per field (the
-// force pass's phase 1 fills it, phase 2 reads it a vector at a time).
-template <typename T>
-struct PairFields {
-  enum { DX, DY, DZ, R2, H, IH, G, VX, VY, VZ, M, PA, C, RHO, COUNT };
-  std::vector<T> data;
-  int64_t stride = 0;
-
-  void reserve(int64_t most) {
-    const int64_t want = (most + kPad) / kPad * kPad;
-    if (want > stride) {
-      stride = want;
-      data.assign(static_cast<size_t>(COUNT * stride), T(0));
-    }
-  }
-  T* operator[](int field) { return data.data() + field * stride; }
-};
-
-// The grad-h force pass of jaxsph.physics.forces for rows [lo, hi). Per row, phase 1 takes
-// the listed neighbours inside either support (the row's own fields, the neighbours'
-// fields copied out of their records into PairFields); phase 2 evaluates their terms
-// a vector of pairs at a time, with no gather and no branch. Measured here on the 32^3 box
-// (f64, one CPU): 57 ms with phase 2 pair by pair, 65 ms for one branch-free loop over
-// every slot, 72 ms for that loop vectorised with AVX2 gathers of the records.
+// The grad-h force pass of jaxsph.physics.forces for rows [lo, hi). Per row, phase 1 finds
+// the listed neighbours inside either support (a scalar loop that stores only their
+// indices); phase 2 evaluates their terms a vector of pairs at a time, reading each
+// neighbour's record lane by lane. Measured here on the 32^3 box (f64, one CPU): phase 1
+// copying every field of the kept neighbours into arrays took 33 of the pass's 37 ms (14
+// stores a slot, which the CPU retires one a cycle); before that, phase 2 pair by pair
+// took 57 ms, one branch-free loop over every slot 65 ms and that loop vectorised with
+// AVX2 gathers 72 ms.
 template <int KID, int D, typename T>
 void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T support,
                 bool viscosity, T alpha, T beta, T* accel, T* dedt, T* mu_max, int64_t lo,
                 int64_t hi) {
   using R = Rec<D>;
   using V = typename Lanes<T>::type;
-  using F = PairFields<T>;
+  constexpr int W = Lanes<T>::count;
   const T grow = T(1) + T(16) * std::numeric_limits<T>::epsilon();
   const T visc = viscosity ? T(1) : T(0);
-  F pf;
+  std::vector<int64_t> nb;
   for (int64_t a = lo; a < hi; ++a) {
     const T* ra = rec + a * R::SIZE;
     const T ha = ra[R::H], iha = ra[R::IH], pa_a = ra[R::PA], c_a = ra[R::C],
             rho_a = ra[R::RHO], g_a = ra[R::G];
-    pf.reserve(L.K + (L.xrow[a] >= 0 ? L.K2 : 0));
-    T* col[F::COUNT];
-    for (int f = 0; f < F::COUNT; ++f) col[f] = pf[f];
+    const int64_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad;
+    if (static_cast<int64_t>(nb.size()) < most) nb.resize(most);
     int64_t cnt = 0;
     L.segments(a, [&](const int32_t* slots, int64_t width) {
       for (int64_t s = 0; s < width; ++s) {
         const int64_t b = slots[s];
         if (b >= L.n) continue;
         const T* rb = rec + b * R::SIZE;
-        T d[3] = {T(0), T(0), T(0)};
-        geo.displacement(ra + R::X, rb + R::X, a < b, d);
         T r2 = T(0);
-        for (int k = 0; k < D; ++k) r2 += d[k] * d[k];
+        for (int k = 0; k < D; ++k) {
+          T v = ra[R::X + k] - rb[R::X + k];
+          if (geo.periodic[k] && std::fabs(v) >= T(0.5) * geo.box[k])
+            v -= geo.box[k] * std::floor(v * geo.inv_box[k] + T(0.5));
+          r2 += v * v;
+        }
         const T hb = rb[R::H];
         const T reach = support * (ha > hb ? ha : hb);
-        col[F::DX][cnt] = d[0];
-        col[F::DY][cnt] = d[1];
-        col[F::DZ][cnt] = d[2];
-        col[F::R2][cnt] = r2;
-        col[F::H][cnt] = hb;
-        col[F::IH][cnt] = rb[R::IH];
-        col[F::G][cnt] = rb[R::G];
-        col[F::VX][cnt] = rb[R::V];
-        col[F::VY][cnt] = D > 1 ? rb[R::V + (D > 1 ? 1 : 0)] : T(0);
-        col[F::VZ][cnt] = D > 2 ? rb[R::V + (D > 2 ? 2 : 0)] : T(0);
-        col[F::M][cnt] = rb[R::M];
-        col[F::PA][cnt] = rb[R::PA];
-        col[F::C][cnt] = rb[R::C];
-        col[F::RHO][cnt] = rb[R::RHO];
-        // outside both supports every term is zero; a NaN distance is kept
-        cnt += !(r2 > reach * reach * grow);
+        nb[cnt] = b;
+        cnt += !(r2 > reach * reach * grow);  // outside both supports: all zero (NaN kept)
       }
     });
-    // Padded to whole lanes with massless copies of the row at r = 0: exactly nothing.
-    for (; cnt % kPad; ++cnt) {
-      for (int f = 0; f < F::COUNT; ++f) col[f][cnt] = T(0);
-      col[F::H][cnt] = ha;
-      col[F::IH][cnt] = iha;
-      col[F::G][cnt] = g_a;
-      col[F::RHO][cnt] = rho_a;
+    const int64_t real = cnt;
+    for (; cnt % kPad; ++cnt) nb[cnt] = a;  // the row itself, massless: exactly nothing
+    T va[3] = {T(0), T(0), T(0)}, xa[3] = {T(0), T(0), T(0)};
+    for (int k = 0; k < D; ++k) {
+      va[k] = ra[R::V + k];
+      xa[k] = ra[R::X + k];
     }
-    T va[3] = {T(0), T(0), T(0)};
-    for (int k = 0; k < D; ++k) va[k] = ra[R::V + k];
     const V zero = {};
     V ax = zero, ay = zero, az = zero, de = zero, mu_top = zero;
-    auto load = [&](int f, int64_t p) {
-      V out;
-      std::memcpy(&out, col[f] + p, sizeof(V));
-      return out;
-    };
-    constexpr int W = Lanes<T>::count;
     for (int64_t p = 0; p < cnt; p += W) {
-      const V dx = load(F::DX, p), dy = load(F::DY, p), dz = load(F::DZ, p);
-      const V r2 = load(F::R2, p), hb = load(F::H, p);
+      const T* rbs[W];
+      for (int l = 0; l < W; ++l) rbs[l] = rec + nb[p + l] * R::SIZE;
+      const auto lanes = std::make_index_sequence<W>{};
+      V d[3] = {zero, zero, zero}, vb[3] = {zero, zero, zero};
+      for (int k = 0; k < D; ++k) {
+        d[k] = xa[k] - gather_field<T>(rbs, R::X + k, lanes);
+        vb[k] = gather_field<T>(rbs, R::V + k, lanes);
+      }
+      const V hb = gather_field<T>(rbs, R::H, lanes), ihb = gather_field<T>(rbs, R::IH, lanes);
+      const V gb = gather_field<T>(rbs, R::G, lanes), pab = gather_field<T>(rbs, R::PA, lanes);
+      const V cb = gather_field<T>(rbs, R::C, lanes), rhob = gather_field<T>(rbs, R::RHO, lanes);
+      V mb = gather_field<T>(rbs, R::M, lanes);
+      if (p + W > real) {  // the padding's lanes carry no mass
+        for (int l = 0; l < W; ++l)
+          if (p + l >= real) mb[l] = T(0);
+      }
+      bool wrap = false;
+      for (int k = 0; k < D; ++k) {
+        if (!geo.periodic[k]) continue;
+        wrap |= any_lane((d[k] < T(0) ? -d[k] : d[k]) >= T(0.5) * geo.box[k]);
+      }
+      if (wrap) {  // a pair across a periodic side: the wrapped displacement, lane by lane
+        for (int l = 0; l < W; ++l) {
+          const int64_t b = nb[p + l];
+          T dl[D];
+          geo.displacement(ra + R::X, rec + b * R::SIZE + R::X, a < b, dl);
+          for (int k = 0; k < D; ++k) d[k][l] = dl[k];
+        }
+      }
+      V r2 = d[0] * d[0];
+      if constexpr (D > 1) r2 += d[1] * d[1];
+      if constexpr (D > 2) r2 += d[2] * d[2];
       V r;
       for (int l = 0; l < W; ++l) r[l] = std::sqrt(r2[l]);
       const V reach = support * (hb > ha ? hb : ha + zero);
       const V inv_r = T(1) / (r > T(0) ? r : zero + T(1));
-      const V q_a = r * iha, q_b = r * load(F::IH, p);
+      const V q_a = r * iha, q_b = r * ihb;
       V dfa, dfb;
       if constexpr (KID == kM4) {
         const V ta = clip0<T>(T(2) - q_a), tb = clip0<T>(T(2) - q_b);
@@ -402,23 +435,22 @@ void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T suppo
         }
       }
       const V f_a = g_a * dfa;
-      const V f_b = load(F::G, p) * dfb;
-      V vr = (va[0] - load(F::VX, p)) * dx;
-      if constexpr (D > 1) vr += (va[1] - load(F::VY, p)) * dy;
-      if constexpr (D > 2) vr += (va[2] - load(F::VZ, p)) * dz;
-      const V mb = load(F::M, p);
+      const V f_b = gb * dfb;
+      V vr = (va[0] - vb[0]) * d[0];
+      if constexpr (D > 1) vr += (va[1] - vb[1]) * d[1];
+      if constexpr (D > 2) vr += (va[2] - vb[2]) * d[2];
       const V f_bar = T(0.5) * (f_a + f_b);
       const V h_bar = T(0.5) * (ha + hb);
       const V mu = h_bar * vr / (r2 + T(0.01) * h_bar * h_bar);
-      const V c_bar = T(0.5) * (c_a + load(F::C, p));
-      const V rho_bar = T(0.5) * (rho_a + load(F::RHO, p));
+      const V c_bar = T(0.5) * (c_a + cb);
+      const V rho_bar = T(0.5) * (rho_a + rhob);
       const V pi_raw = (-alpha * c_bar * mu + beta * mu * mu) / rho_bar;
       const V pi = vr < T(0) ? pi_raw * visc : zero;
-      const V coef = mb * (pa_a * f_a + load(F::PA, p) * f_b) + mb * pi * f_bar;
+      const V coef = mb * (pa_a * f_a + pab * f_b) + mb * pi * f_bar;
       de += pa_a * mb * f_a * vr + T(0.5) * mb * pi * f_bar * vr;
-      ax -= coef * dx;
-      ay -= coef * dy;
-      az -= coef * dz;
+      ax -= coef * d[0];
+      if constexpr (D > 1) ay -= coef * d[1];
+      if constexpr (D > 2) az -= coef * d[2];
       const V amu_raw = (mu < T(0) ? -mu : mu) * visc;
       const V amu = r < reach ? amu_raw : zero;
       mu_top = (amu > mu_top) | (amu != amu) ? amu : mu_top;  // a NaN mu is kept
@@ -558,11 +590,8 @@ inline T min_image_jaxmd(T d, T L) {
   return v - T(0.5) * L;
 }
 
-// The list's small rows (jaxsph.neighbors._build): every particle's candidates are the
-// particles of the 3^dim cells around its own in jax-md's cell list, in the order the
-// jax.numpy build takes them (cell shifts with the last axis fastest, then the cell's
-// slots); a candidate is listed where it lies within max(R_a, R_b) (and is not a itself).
-// Writes each row's count of listed pairs and its first K of them (n past the count).
+// Rows lo..hi-1 of the list's small rows (see list_cells), one by one from each row's own
+// cell coordinates.
 template <typename T>
 void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t* ids,
                const T* box, int dim, int gdim, const int64_t* cells, int64_t capacity,
@@ -617,6 +646,133 @@ void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t
   }
 }
 
+// The list's small rows (jaxsph.neighbors._build): every particle's candidates are the
+// particles of the 3^dim cells around its own in jax-md's cell list, in the order the
+// jax.numpy build takes them (cell shifts with the last axis fastest, then the cell's
+// slots); a candidate is listed where it lies within max(R_a, R_b) (and is not a itself).
+// Writes each row's count of listed pairs and its first K of them (n past the count).
+//
+// The work goes cell by cell: for each neighbouring cell (in shift order) its particles'
+// positions and reaches are copied out once, and every particle of the cell tests them a
+// vector at a time; each row gets its matches in the candidate order of the jax.numpy
+// build. Threads take whole cells (a row is written by its cell's thread only).
+template <typename T, int DIM>
+void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, int,
+                int gdim, const int64_t* cells, int64_t capacity, int periodic, int64_t n,
+                int64_t K, int32_t* counts, int32_t* idx, char* visited, int64_t c_lo,
+                int64_t c_hi) {
+  using V = typename Lanes<T>::type;
+  constexpr int W = Lanes<T>::count;
+  constexpr int dim = DIM;
+  int shifts[27][3];
+  int ns = 1;
+  for (int k = 0; k < dim; ++k) ns *= 3;
+  for (int s = 0; s < ns; ++s) {
+    int rest = s;
+    for (int k = gdim - 1; k >= 0; --k) {  // the last axis fastest (meshgrid "ij")
+      if (k < dim) {
+        shifts[s][k] = rest % 3 - 1;
+        rest /= 3;
+      } else {
+        shifts[s][k] = 0;
+      }
+    }
+  }
+  const int64_t mult[3] = {1, cells[0], cells[0] * (gdim > 1 ? cells[1] : 1)};
+  const int64_t padded = (capacity + W - 1) / W * W;
+  std::vector<T> bx[3];
+  for (auto& v : bx) v.assign(padded, T(0));
+  std::vector<T> br(padded, T(0));
+  std::vector<int64_t> bi(padded, n);
+  std::vector<int64_t> members;
+  members.reserve(capacity);
+  for (int64_t f = c_lo; f < c_hi; ++f) {
+    members.clear();
+    const int32_t* own = ids + f * capacity;
+    for (int64_t j = 0; j < capacity; ++j)
+      if (own[j] < n) {
+        members.push_back(own[j]);
+        visited[own[j]] = 1;
+      }
+    if (members.empty()) continue;
+    int64_t coord[3] = {f % cells[0], (f / cells[0]) % (gdim > 1 ? cells[1] : 1),
+                        gdim > 2 ? f / (cells[0] * cells[1]) : 0};
+    for (int s = 0; s < ns; ++s) {
+      int64_t flat = 0;
+      for (int k = 0; k < gdim; ++k) {
+        int64_t c = (coord[k] + shifts[s][k]) % cells[k];
+        if (c < 0) c += cells[k];
+        flat += c * mult[k];
+      }
+      // No pair between these two cells wraps where the shift stays inside the grid on
+      // every periodic axis of 5 or more cells (|d| < 2 cells < L/2 there).
+      bool nowrap = true;
+      for (int k = 0; k < dim; ++k) {
+        const int64_t c = coord[k] + shifts[s][k];
+        if ((periodic >> k) & 1) nowrap &= cells[k] >= 5 && c >= 0 && c < cells[k];
+      }
+      const int32_t* slot = ids + flat * capacity;
+      int64_t m = 0;
+      for (int64_t j = 0; j < capacity; ++j) {
+        const int64_t b = slot[j];
+        if (b >= n) continue;
+        for (int k = 0; k < dim; ++k) bx[k][m] = x[b * dim + k];
+        br[m] = reach[b];
+        bi[m] = b;
+        ++m;
+      }
+      if (m == 0) continue;
+      const int64_t mp = (m + W - 1) / W * W;
+      for (int64_t j = m; j < mp; ++j) {  // padding: NaN positions are never within reach
+        for (int k = 0; k < dim; ++k) bx[k][j] = std::numeric_limits<T>::quiet_NaN();
+        br[j] = T(0);
+        bi[j] = n;
+      }
+      T half[3] = {T(0), T(0), T(0)};  // L/2 on the periodic axes, 0 on the others
+      for (int k = 0; k < dim; ++k) half[k] = ((periodic >> k) & 1) ? T(0.5) * box[k] : T(0);
+      const T* bxk[3] = {bx[0].data(), bx[1].data(), bx[2].data()};
+      for (const int64_t a : members) {
+        const T ra = reach[a];
+        int32_t* row = idx + a * K;
+        int64_t cnt = counts[a];
+        T xa[3] = {T(0), T(0), T(0)};
+        for (int k = 0; k < dim; ++k) xa[k] = x[a * dim + k];
+        for (int64_t j = 0; j < mp; j += W) {
+          V d[3];
+#pragma GCC unroll 3
+          for (int k = 0; k < dim; ++k) {
+            V xb;
+            std::memcpy(&xb, bxk[k] + j, sizeof(V));
+            // jax-md's mod(d + L/2, L) - L/2 is (d + L/2) - L/2 where nothing wraps (and
+            // d itself, exactly, on an axis that is not periodic: half is 0 there)
+            d[k] = ((xa[k] - xb) + half[k]) - half[k];
+          }
+          if (!nowrap) {
+            for (int k = 0; k < dim; ++k)
+              if ((periodic >> k) & 1)
+                for (int l = 0; l < W; ++l)
+                  d[k][l] = min_image_jaxmd(xa[k] - bxk[k][j + l], box[k]);
+          }
+          V r2 = d[0] * d[0];
+          if constexpr (DIM > 1) r2 += d[1] * d[1];
+          if constexpr (DIM > 2) r2 += d[2] * d[2];
+          V rb;
+          std::memcpy(&rb, br.data() + j, sizeof(V));
+          const V lim = rb > ra ? rb : rb * T(0) + ra;
+          for (unsigned bits = lane_bits(r2 < lim * lim); bits; bits &= bits - 1) {
+            const int64_t b = bi[j + __builtin_ctz(bits)];
+            if (b != a) {
+              if (cnt < K) row[cnt] = static_cast<int32_t>(b);
+              ++cnt;
+            }
+          }
+        }
+        counts[a] = static_cast<int32_t>(cnt);
+      }
+    }
+  }
+}
+
 template <ffi::DataType DT>
 ffi::Error ListRows(ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S32> cell_id,
                     ffi::Buffer<ffi::S32> ids, ffi::Buffer<DT> box, int64_t dim, int64_t gdim,
@@ -630,12 +786,30 @@ ffi::Error ListRows(ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S
   if (dim < 1 || dim > 3 || gdim < dim || gdim > 3)
     return ffi::Error::InvalidArgument("bad grid dimensions");
   const int64_t cells[3] = {cells0, cells1, cells2};
-  parallel_rows(n, [&](int64_t lo, int64_t hi) {
-    list_rows<T>(x.typed_data(), reach.typed_data(), cell_id.typed_data(), ids.typed_data(),
-                 box.typed_data(), static_cast<int>(dim), static_cast<int>(gdim), cells,
-                 capacity, static_cast<int>(periodic), n, K, counts->typed_data(),
-                 idx->typed_data(), lo, hi);
-  });
+  int32_t* cnt = counts->typed_data();
+  int32_t* out = idx->typed_data();
+  std::fill(cnt, cnt + n, 0);
+  std::fill(out, out + n * K, static_cast<int32_t>(n));
+  const int64_t ncells = cells0 * (gdim > 1 ? cells1 : 1) * (gdim > 2 ? cells2 : 1);
+  std::vector<char> visited(n, 0);
+  auto run = [&](auto dtag) {
+    constexpr int D = decltype(dtag)::value;
+    parallel_rows(ncells, [&](int64_t lo, int64_t hi) {
+      list_cells<T, D>(x.typed_data(), reach.typed_data(), ids.typed_data(), box.typed_data(),
+                       D, static_cast<int>(gdim), cells, capacity,
+                       static_cast<int>(periodic), n, K, cnt, out, visited.data(), lo, hi);
+    });
+  };
+  if (dim == 1) run(std::integral_constant<int, 1>{});
+  else if (dim == 2) run(std::integral_constant<int, 2>{});
+  else run(std::integral_constant<int, 3>{});
+  // Particles a full cell left out of its slots (the build reports CELLS_FULL): their rows
+  // one by one from their own cell coordinates, as the jax.numpy build takes them.
+  for (int64_t a = 0; a < n; ++a)
+    if (!visited[a])
+      list_rows<T>(x.typed_data(), reach.typed_data(), cell_id.typed_data(), ids.typed_data(),
+                   box.typed_data(), static_cast<int>(dim), static_cast<int>(gdim), cells,
+                   capacity, static_cast<int>(periodic), n, K, cnt, out, a, a + 1);
   return ffi::Error::Success();
 }
 
