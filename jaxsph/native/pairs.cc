@@ -590,19 +590,14 @@ inline T min_image_jaxmd(T d, T L) {
   return v - T(0.5) * L;
 }
 
-// Rows lo..hi-1 of the list's small rows (see list_cells), one by one from each row's own
-// cell coordinates.
-template <typename T>
-void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t* ids,
-               const T* box, int dim, int gdim, const int64_t* cells, int64_t capacity,
-               int periodic, int64_t n, int64_t K, int32_t* counts, int32_t* idx, int64_t lo,
-               int64_t hi) {
-  int shifts[27][3];
+// The 3^dim cell shifts of the jax.numpy build, in its order (meshgrid "ij": the last
+// axis fastest); a grid axis past the physical ones (a 1-D line's) stays at 0.
+inline int cell_shifts(int dim, int gdim, int shifts[27][3]) {
   int ns = 1;
   for (int k = 0; k < dim; ++k) ns *= 3;
   for (int s = 0; s < ns; ++s) {
     int rest = s;
-    for (int k = gdim - 1; k >= 0; --k) {  // the last axis fastest (meshgrid "ij")
+    for (int k = gdim - 1; k >= 0; --k) {
       if (k < dim) {
         shifts[s][k] = rest % 3 - 1;
         rest /= 3;
@@ -611,6 +606,18 @@ void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t
       }
     }
   }
+  return ns;
+}
+
+// Rows lo..hi-1 of the list's small rows (see list_cells), one by one from each row's own
+// cell coordinates.
+template <typename T>
+void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t* ids,
+               const T* box, int dim, int gdim, const int64_t* cells, int64_t capacity,
+               int periodic, int64_t n, int64_t K, int32_t* counts, int32_t* idx, int64_t lo,
+               int64_t hi) {
+  int shifts[27][3];
+  const int ns = cell_shifts(dim, gdim, shifts);
   int64_t mult[3] = {1, cells[0], cells[0] * (gdim > 1 ? cells[1] : 1)};
   for (int64_t a = lo; a < hi; ++a) {
     int32_t* row = idx + a * K;
@@ -665,19 +672,7 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
   constexpr int W = Lanes<T>::count;
   constexpr int dim = DIM;
   int shifts[27][3];
-  int ns = 1;
-  for (int k = 0; k < dim; ++k) ns *= 3;
-  for (int s = 0; s < ns; ++s) {
-    int rest = s;
-    for (int k = gdim - 1; k >= 0; --k) {  // the last axis fastest (meshgrid "ij")
-      if (k < dim) {
-        shifts[s][k] = rest % 3 - 1;
-        rest /= 3;
-      } else {
-        shifts[s][k] = 0;
-      }
-    }
-  }
+  const int ns = cell_shifts(dim, gdim, shifts);
   const int64_t mult[3] = {1, cells[0], cells[0] * (gdim > 1 ? cells[1] : 1)};
   const int64_t padded = (capacity + W - 1) / W * W;
   std::vector<T> bx[3];
