@@ -11,6 +11,11 @@
 //       viscosity (alpha, beta) and the compression work: dv/dt, de/dt and each row's
 //       max |mu_ab| inside the support.
 //
+// and the list build's candidate tests on jax-md's cell list:
+//
+//   jaxsph_list_rows: each particle's listed neighbours (within max(R_a, R_b)) among the
+//       particles of its 3^dim cells, in the jax.numpy build's order (jaxsph.neighbors).
+//
 // Rows are split over the CPUs this process may run on (std::thread). A row reads its
 // neighbours' fields by index: idx [n, K] with n on padded slots, and for the rows whose
 // neighbours continue past K the further ones in extra [M, K2], found through xrow [n]
