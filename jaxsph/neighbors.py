@@ -862,11 +862,22 @@ def _grid_cost(physics: Physics, pos: np.ndarray, reach: np.ndarray, cell: float
     return 3**physics.dim * grid.capacity + _large_cost(levels, grid, n, physics.dim), grid, large
 
 
+# Cells that hold every particle's reach are this much wider than the largest: room for h
+# to grow before a reach crosses them. Without it a near-uniform box whose side is a whole
+# number of reaches plus a sliver (64^3 at h = 1.2 dx: cells 0.4 % past the reach) overflowed
+# within a few steps, and the re-allocation added a large-reach set (a slower list build
+# for 5 % of the particles, the whole run long).
+CELL_HEADROOM = 1.03
+
+
 def _choose_grid(physics: Physics, pos: np.ndarray, reach: np.ndarray,
                  settings: NeighborSettings):
-    """``(cost, grid, large)`` minimising the candidates tested per particle."""
+    """``(cost, grid, large)`` minimising the candidates tested per particle (the cells
+    holding every reach get ``CELL_HEADROOM``)."""
     best = (math.inf, None, 0)
-    for q in sorted(set(np.quantile(reach, [0.5, 0.75, 0.9, 0.95, 0.98, 0.99, 1.0]))):
+    qs = np.quantile(reach, [0.5, 0.75, 0.9, 0.95, 0.98, 0.99, 1.0])
+    qs = np.where(qs >= qs[-1], qs[-1] * CELL_HEADROOM, qs)
+    for q in sorted(set(qs)):
         cand = _grid_cost(physics, pos, reach, float(q), settings.capacity_multiplier)
         if cand[0] < best[0]:
             best = cand
@@ -1193,7 +1204,12 @@ def allocate(physics: Physics, position: Array, h: Array,
     if onset and grid is not None:
         grid = replace(grid, capacity=max(grid.capacity,
                                           round_capacity(2 * previous.grid.capacity)))
-    if grid is not None and (large > 0 or full):
+    # A set that overflowed is rebuilt with room to grow, unless the new cells hold every
+    # reach seen with ``CELL_HEADROOM`` to spare in a flow that is not a blast (a
+    # near-uniform box whose h rose by a percent or two: bigger cells serve it better).
+    roomy = grid is not None and not settings.blast and not (keep and previous.large) and (
+        CELL_HEADROOM * r_max <= grid.cell_size)
+    if grid is not None and (large > 0 or (full and not roomy)):
         # Large rows cost little (a stencil of cells each): be generous, since a filling
         # large set keeps filling (a blast's centre, a free surface).
         prev = [cap for cap, _ in previous.large] if keep else []

@@ -422,6 +422,42 @@ def test_a_blast_is_sized_at_its_onset():
     assert blast.grid.capacity >= 2 * calm.grid.capacity
 
 
+def test_cells_leave_room_for_h_to_grow_and_a_roomy_overflow_adds_no_large_set():
+    """A uniform lattice whose side is a whole number of reaches plus a sliver gets cells
+    ``CELL_HEADROOM`` past its reach (not the sliver), and a smooth flow whose h rose past
+    the cells is re-allocated on wider cells with no large-reach set when they hold every
+    reach with that room (a blast still gets one)."""
+    from jaxsph.neighbors import CELL_HEADROOM, LARGE_FULL
+
+    n_side = 64
+    ax = (np.arange(n_side) + 0.5) / n_side
+    pos = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
+    physics = Physics(dim=2, box=(1.0, 1.0))
+    settings = NeighborSettings(method="cell")
+    # reach 0.999 / 20 of the box: 20 cells would be 0.1 % past it
+    h = np.full(n_side**2, 0.999 / 20 / (2 * 1.05 * 1.1))
+    first, _ = allocate(physics, jnp.asarray(pos), jnp.asarray(h), settings)
+    reach = float(first.radius(jnp.asarray(h[:1]), settings.cutoff_margin)[0])
+    assert first.grid.cell_size >= CELL_HEADROOM * reach
+    assert first.grid.cells[0] < 20
+    # cells a sliver past the reach (h 3 % lower: 20 cells), then h up 2 % past them
+    tight = allocate(physics, jnp.asarray(pos), jnp.asarray(h / 1.03), settings)[0]
+    assert tight.grid.cells[0] == 20 and not tight.large
+    grown = h * 1.02
+    for blast in (False, True):
+        s2 = replace(settings, blast=blast)
+        again, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(grown), s2,
+                               previous=replace(tight, settings=s2.for_dim(2)),
+                               grow=LARGE_FULL)
+        assert int(nbrs.overflow) == 0
+        r2 = float(again.radius(jnp.asarray(grown[:1]), settings.cutoff_margin)[0])
+        assert r2 > tight.grid.cell_size
+        if blast:
+            assert again.large
+        else:
+            assert not again.large and again.grid.cell_size >= CELL_HEADROOM * r2
+
+
 def _varied_state(dim, boundary, n, seed):
     rng = np.random.default_rng(seed)
     box = np.array([1.0, 0.8, 0.9][:dim])

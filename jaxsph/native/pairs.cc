@@ -23,11 +23,14 @@
 #include <sched.h>
 
 #include <algorithm>
+#include <array>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <type_traits>
 #include <utility>
 
@@ -133,24 +136,47 @@ int allowed_cpus() {
   return std::max(1u, std::thread::hardware_concurrency());
 }
 
-// Calls body(lo, hi) on contiguous ranges of [0, n), one per thread, each of at least
-// `grain` items where there are enough.
+// Calls body(lo, hi) on contiguous blocks covering [0, n) once, each of at least `grain`
+// items where there are enough. Blocks are taken in turn by whichever worker is free, so
+// that one slowed by another process does not hold the others up. The workers are the
+// calling thread and tasks on XLA's own intra-op threads (`pool`, where XLA gives one):
+// threads of our own beside them ran the passes 15-25 % slower inside a larger program on
+// 2 CPUs, XLA's idle threads spinning for work. Results do not depend on the workers: each
+// row is summed by one of them.
 template <typename F>
-void parallel_rows(int64_t n, F&& body, int64_t grain = 256) {
+void parallel_rows(ffi::ThreadPool* pool, int64_t n, F&& body, int64_t grain = 256) {
+  const int64_t pool_threads = pool != nullptr ? pool->num_threads() : 0;
   int threads = static_cast<int>(
       std::min<int64_t>(allowed_cpus(), std::max<int64_t>(1, n / grain)));
+  if (pool_threads > 0) threads = static_cast<int>(std::min<int64_t>(threads, pool_threads + 1));
   if (threads <= 1) {
     body(int64_t(0), n);
     return;
   }
-  std::vector<std::thread> pool;
-  int64_t per = (n + threads - 1) / threads;
+  struct Shared {
+    std::atomic<int64_t> next{0};
+    std::atomic<int> running{0};
+    int64_t n, block;
+  };
+  auto shared = std::make_shared<Shared>();
+  shared->n = n;
+  shared->block = std::max<int64_t>(grain, n / (int64_t(threads) * 16));
+  // A task that starts after the last block was taken calls nothing: `body` may be gone.
+  auto work = [shared, &body] {
+    shared->running.fetch_add(1);
+    for (int64_t lo; (lo = shared->next.fetch_add(shared->block)) < shared->n;)
+      body(lo, std::min(shared->n, lo + shared->block));
+    shared->running.fetch_sub(1);
+  };
+  std::vector<std::thread> own;
   for (int t = 1; t < threads; ++t) {
-    int64_t lo = t * per, hi = std::min(n, lo + per);
-    if (lo < hi) pool.emplace_back([&body, lo, hi] { body(lo, hi); });
+    if (pool_threads > 0) pool->Schedule([work] { work(); });
+    else own.emplace_back(work);
   }
-  body(int64_t(0), std::min(n, per));
-  for (auto& th : pool) th.join();
+  for (int64_t lo; (lo = shared->next.fetch_add(shared->block)) < n;)
+    body(lo, std::min(n, lo + shared->block));
+  for (auto& th : own) th.join();
+  while (shared->running.load() > 0) std::this_thread::yield();
 }
 
 struct Lists {
@@ -232,6 +258,18 @@ inline typename Lanes<T>::type gather_field(const T* const* rb, int f,
   return typename Lanes<T>::type{rb[I][f]...};
 }
 
+// floor of each lane (one instruction with AVX2's instruction set).
+template <typename T>
+inline typename Lanes<T>::type floor_lanes(typename Lanes<T>::type v) {
+#if defined(__AVX2__)
+  if constexpr (sizeof(T) == 8) return (typename Lanes<T>::type)_mm256_floor_pd((__m256d)v);
+  else return (typename Lanes<T>::type)_mm256_floor_ps((__m256)v);
+#else
+  for (int l = 0; l < Lanes<T>::count; ++l) v[l] = std::floor(v[l]);
+  return v;
+#endif
+}
+
 template <typename T>
 inline T lane_sum(typename Lanes<T>::type v) {
   T out = T(0);
@@ -259,29 +297,96 @@ inline void own_sums(const T* __restrict r, const T* __restrict m, int64_t cnt, 
   sdh_out = lane_sum<T>(sdh);
 }
 
+// Byte shuffles that move the 32-bit lanes set in a 4-bit mask to the front, in lane
+// order (one per mask; 0x80 bytes give zero).
+alignas(16) const std::array<std::array<uint8_t, 16>, 16> kCompress = [] {
+  std::array<std::array<uint8_t, 16>, 16> t{};
+  for (int bits = 0; bits < 16; ++bits) {
+    int o = 0;
+    for (int l = 0; l < 4; ++l) {
+      if (!((bits >> l) & 1)) continue;
+      for (int byte = 0; byte < 4; ++byte) t[bits][4 * o + byte] = uint8_t(4 * l + byte);
+      ++o;
+    }
+    for (; o < 4; ++o)
+      for (int byte = 0; byte < 4; ++byte) t[bits][4 * o + byte] = 0x80;
+  }
+  return t;
+}();
+
+// Stores the indices ids[l] of the lanes l set in `bits`, other than `self`, at out in
+// lane order (one shuffle per 4 lanes; out has room for W past them) and returns how many.
+template <int W>
+inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t self, int32_t* out) {
+  int64_t cnt = 0;
+  for (int q = 0; q < W; q += 4, bits >>= 4) {
+#if defined(__AVX2__)
+    const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(ids + q));
+    const unsigned same = static_cast<unsigned>(
+        _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(v, _mm_set1_epi32(self)))));
+    const unsigned keep = bits & 15u & ~same;
+    const __m128i ctl =
+        _mm_load_si128(reinterpret_cast<const __m128i*>(kCompress[keep].data()));
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(out + cnt), _mm_shuffle_epi8(v, ctl));
+    cnt += __builtin_popcount(keep);
+#else
+    for (int l = 0; l < 4; ++l) {
+      out[cnt] = ids[q + l];
+      cnt += ((bits >> l) & 1u) & unsigned(ids[q + l] != self);
+    }
+#endif
+  }
+  return cnt;
+}
+
 // The h solve of jaxsph.physics.density for rows [lo, hi): per row, the listed pairs'
 // distances and masses once, then `iterations` Newton steps of
 // g(h) = rho(h) - m (eta / h)^d, each limited to a factor of 2, and the sums at the result.
+// (Splitting the pairs as they are read into those inside 1.05 times the support and the
+// rest, so that the sums near the first h skip the rest, was tried on the 32^3 box: the
+// sums took a quarter less, the split cost more than that.)
 template <int KID, int D, typename T>
 void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T* m,
                   const T* h0, T sigma, T eta, int iterations, T* h_out, T* rho_out,
                   T* drho_out, T* rel_out, int64_t lo, int64_t hi) {
+  using V = typename Lanes<T>::type;
+  constexpr int W = Lanes<T>::count;
   std::vector<T> rs, ms;
-  rs.reserve(256);
-  ms.reserve(256);
   const T f0 = shape<KID, D, T>(T(0)).f;
   for (int64_t a = lo; a < hi; ++a) {
-    rs.clear();
-    ms.clear();
+    const size_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad;
+    if (rs.size() < most) {
+      rs.resize(most);
+      ms.resize(most);
+    }
     const T* xa = x + a * D;
+    int64_t at = 0;
     L.segments(a, [&](const int32_t* slots, int64_t cnt) {
-      const size_t at = rs.size();
-      rs.resize(at + cnt);
-      ms.resize(at + cnt);
       T* __restrict ro = rs.data() + at;
       T* __restrict mo = ms.data() + at;
+      at += cnt;
       // a padded slot reads particle a itself, with no mass: it adds exactly nothing
-      for (int64_t s = 0; s < cnt; ++s) {
+      int64_t s = 0;
+      for (; s + W <= cnt; s += W) {  // W pairs at a time, each lane's fields loaded alone
+        int64_t b[W];
+        V mv;
+        for (int l = 0; l < W; ++l) {
+          const bool valid = slots[s + l] < L.n;
+          b[l] = valid ? slots[s + l] : a;
+          mv[l] = valid ? m[b[l]] : T(0);
+        }
+        V r2 = {};
+        for (int k = 0; k < D; ++k) {
+          V xb;
+          for (int l = 0; l < W; ++l) xb[l] = x[b[l] * D + k];
+          V v = xa[k] - xb;
+          if (geo.periodic[k]) v -= geo.box[k] * floor_lanes<T>(v * geo.inv_box[k] + T(0.5));
+          r2 += v * v;
+        }
+        std::memcpy(ro + s, &r2, sizeof(V));
+        std::memcpy(mo + s, &mv, sizeof(V));
+      }
+      for (; s < cnt; ++s) {
         const int64_t b0 = slots[s];
         const bool valid = b0 < L.n;
         const int64_t b = valid ? b0 : a;
@@ -294,13 +399,10 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
       }
     });
     // Padded to whole lanes with pairs of no mass at r = 0 (which add exactly nothing).
-    while (rs.size() % kPad) {
-      rs.push_back(T(0));
-      ms.push_back(T(0));
-    }
-    for (size_t s = 0; s < rs.size(); ++s) rs[s] = std::sqrt(rs[s]);  // NaN stays NaN
+    for (; at % kPad; ++at) rs[at] = ms[at] = T(0);
+    for (int64_t s = 0; s < at; ++s) rs[s] = std::sqrt(rs[s]);  // NaN stays NaN
     const T ma = m[a];
-    const int64_t cnt = static_cast<int64_t>(rs.size());
+    const int64_t cnt = at;
     // rho = sigma/h^d (m_a f(0) + sum m_b f(q)), drho/dh = -sigma/h^(d+1) (m_a d f(0) +
     // sum m_b (d f(q) + q f'(q))).
     auto sums = [&](T h, T& rho, T& drho) {
@@ -364,7 +466,32 @@ void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T suppo
     if (static_cast<int64_t>(nb.size()) < most) nb.resize(most);
     int64_t cnt = 0;
     L.segments(a, [&](const int32_t* slots, int64_t width) {
-      for (int64_t s = 0; s < width; ++s) {
+      int64_t s = 0;
+      for (; s + W <= width; s += W) {  // W slots at a time, each lane's record read alone
+        int64_t b[W];
+        bool valid[W];
+        const T* rbs[W];
+        for (int l = 0; l < W; ++l) {
+          valid[l] = slots[s + l] < L.n;
+          b[l] = valid[l] ? slots[s + l] : a;
+          rbs[l] = rec + b[l] * R::SIZE;
+        }
+        const auto lanes = std::make_index_sequence<W>{};
+        V r2 = {};
+        for (int k = 0; k < D; ++k) {
+          V v = ra[R::X + k] - gather_field<T>(rbs, R::X + k, lanes);
+          if (geo.periodic[k]) v -= geo.box[k] * floor_lanes<T>(v * geo.inv_box[k] + T(0.5));
+          r2 += v * v;
+        }
+        const V hb = gather_field<T>(rbs, R::H, lanes);
+        const V reach = support * (hb > ha ? hb : ha + V{});
+        const unsigned out = lane_bits(r2 > reach * reach * grow);
+        for (int l = 0; l < W; ++l) {
+          nb[cnt] = b[l];
+          cnt += valid[l] & !((out >> l) & 1u);
+        }
+      }
+      for (; s < width; ++s) {
         const int64_t b = slots[s];
         if (b >= L.n) continue;
         const T* rb = rec + b * R::SIZE;
@@ -525,7 +652,7 @@ ffi::Error dispatch(int64_t kernel, int64_t dim, F&& fn) {
 }
 
 template <ffi::DataType DT>
-ffi::Error Density(ffi::Buffer<DT> x, ffi::Buffer<DT> m, ffi::Buffer<DT> h0,
+ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m, ffi::Buffer<DT> h0,
                    ffi::Buffer<ffi::S32> idx, ffi::Buffer<ffi::S32> xrow,
                    ffi::Buffer<ffi::S32> extra, ffi::Buffer<DT> box, int64_t dim,
                    int64_t kernel, double sigma, double support, double eta,
@@ -542,7 +669,7 @@ ffi::Error Density(ffi::Buffer<DT> x, ffi::Buffer<DT> m, ffi::Buffer<DT> h0,
   return dispatch(kernel, dim, [&](auto ktag, auto dtag) {
     constexpr int KID = decltype(ktag)::value, D = decltype(dtag)::value;
     auto geo = make_geometry<T, D>(box.typed_data(), periodic);
-    parallel_rows(n, [&](int64_t lo, int64_t hi) {
+    parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
       density_rows<KID, D, T>(L, geo, x.typed_data(), m.typed_data(), h0.typed_data(),
                               T(sigma), T(eta), static_cast<int>(iterations),
                               h_out->typed_data(), rho_out->typed_data(),
@@ -552,7 +679,7 @@ ffi::Error Density(ffi::Buffer<DT> x, ffi::Buffer<DT> m, ffi::Buffer<DT> h0,
 }
 
 template <ffi::DataType DT>
-ffi::Error Forces(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> m, ffi::Buffer<DT> h,
+ffi::Error Forces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> m, ffi::Buffer<DT> h,
                   ffi::Buffer<DT> rho, ffi::Buffer<DT> pa, ffi::Buffer<DT> c,
                   ffi::Buffer<ffi::S32> idx, ffi::Buffer<ffi::S32> xrow,
                   ffi::Buffer<ffi::S32> extra, ffi::Buffer<DT> box, ffi::Buffer<DT> alpha,
@@ -571,12 +698,12 @@ ffi::Error Forces(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> m, ffi::
     constexpr int KID = decltype(ktag)::value, D = decltype(dtag)::value;
     auto geo = make_geometry<T, D>(box.typed_data(), periodic);
     std::vector<T> rec(static_cast<size_t>(n) * Rec<D>::SIZE);
-    parallel_rows(n, [&](int64_t lo, int64_t hi) {
+    parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
       fill_records<KID, D, T>(x.typed_data(), v.typed_data(), m.typed_data(), h.typed_data(),
                               rho.typed_data(), pa.typed_data(), c.typed_data(), T(sigma),
                               rec.data(), lo, hi);
     });
-    parallel_rows(n, [&](int64_t lo, int64_t hi) {
+    parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
       force_rows<KID, D, T>(L, geo, rec.data(), T(support), viscosity != 0, a_v, b_v,
                             accel->typed_data(), dedt->typed_data(), mu_max->typed_data(),
                             lo, hi);
@@ -664,10 +791,13 @@ void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t
 // slots); a candidate is listed where it lies within max(R_a, R_b) (and is not a itself).
 // Writes each row's count of listed pairs and its first K of them (n past the count).
 //
-// The work goes cell by cell: for each neighbouring cell (in shift order) its particles'
-// positions and reaches are copied out once, and every particle of the cell tests them a
-// vector at a time; each row gets its matches in the candidate order of the jax.numpy
-// build. Threads take whole cells (a row is written by its cell's thread only).
+// The work goes cell by cell: the particles of its 3^dim neighbouring cells (in shift
+// order) have their positions and reaches copied out once, each cell's run padded to whole
+// vectors, and every particle of the cell tests them a vector at a time, writing its
+// matches in that order without a branch (each lane's index is stored, and the count
+// moves past it where it matched). Threads take whole cells (a row is written by its
+// cell's thread only). Measured on the 32^3 box: 55 ms a build with a branch per match
+// found, which the CPU mispredicts (12 % of the candidates match).
 template <typename T, int DIM>
 void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, int,
                 int gdim, const int64_t* cells, int64_t capacity, int periodic, int64_t n,
@@ -679,13 +809,16 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
   int shifts[27][3];
   const int ns = cell_shifts(dim, gdim, shifts);
   const int64_t mult[3] = {1, cells[0], cells[0] * (gdim > 1 ? cells[1] : 1)};
-  const int64_t padded = (capacity + W - 1) / W * W;
+  const int64_t room = ns * ((capacity + W - 1) / W * W);
   std::vector<T> bx[3];
-  for (auto& v : bx) v.assign(padded, T(0));
-  std::vector<T> br(padded, T(0));
-  std::vector<int64_t> bi(padded, n);
+  for (auto& v : bx) v.assign(room, T(0));
+  std::vector<T> br(room, T(0));
+  std::vector<int32_t> bi(room, static_cast<int32_t>(n));
+  std::vector<int32_t> found(room + W);
   std::vector<int64_t> members;
   members.reserve(capacity);
+  T half[3] = {T(0), T(0), T(0)};  // L/2 on the periodic axes, 0 on the others
+  for (int k = 0; k < dim; ++k) half[k] = ((periodic >> k) & 1) ? T(0.5) * box[k] : T(0);
   for (int64_t f = c_lo; f < c_hi; ++f) {
     members.clear();
     const int32_t* own = ids + f * capacity;
@@ -697,6 +830,7 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
     if (members.empty()) continue;
     int64_t coord[3] = {f % cells[0], (f / cells[0]) % (gdim > 1 ? cells[1] : 1),
                         gdim > 2 ? f / (cells[0] * cells[1]) : 0};
+    int64_t m = 0;
     for (int s = 0; s < ns; ++s) {
       int64_t flat = 0;
       for (int k = 0; k < gdim; ++k) {
@@ -704,77 +838,65 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
         if (c < 0) c += cells[k];
         flat += c * mult[k];
       }
-      // No pair between these two cells wraps where the shift stays inside the grid on
-      // every periodic axis of 5 or more cells (|d| < 2 cells < L/2 there).
-      bool nowrap = true;
-      for (int k = 0; k < dim; ++k) {
-        const int64_t c = coord[k] + shifts[s][k];
-        if ((periodic >> k) & 1) nowrap &= cells[k] >= 5 && c >= 0 && c < cells[k];
-      }
       const int32_t* slot = ids + flat * capacity;
-      int64_t m = 0;
+      const int64_t m0 = m;
       for (int64_t j = 0; j < capacity; ++j) {
-        const int64_t b = slot[j];
+        const int32_t b = slot[j];
         if (b >= n) continue;
-        for (int k = 0; k < dim; ++k) bx[k][m] = x[b * dim + k];
+        for (int k = 0; k < dim; ++k) bx[k][m] = x[int64_t(b) * dim + k];
         br[m] = reach[b];
         bi[m] = b;
         ++m;
       }
-      if (m == 0) continue;
-      const int64_t mp = (m + W - 1) / W * W;
-      for (int64_t j = m; j < mp; ++j) {  // padding: NaN positions are never within reach
-        for (int k = 0; k < dim; ++k) bx[k][j] = std::numeric_limits<T>::quiet_NaN();
-        br[j] = T(0);
-        bi[j] = n;
+      if (m == m0) continue;
+      for (; m % W; ++m) {  // padding: NaN positions are never within reach
+        for (int k = 0; k < dim; ++k) bx[k][m] = std::numeric_limits<T>::quiet_NaN();
+        br[m] = T(0);
+        bi[m] = static_cast<int32_t>(n);
       }
-      T half[3] = {T(0), T(0), T(0)};  // L/2 on the periodic axes, 0 on the others
-      for (int k = 0; k < dim; ++k) half[k] = ((periodic >> k) & 1) ? T(0.5) * box[k] : T(0);
-      const T* bxk[3] = {bx[0].data(), bx[1].data(), bx[2].data()};
-      for (const int64_t a : members) {
-        const T ra = reach[a];
-        int32_t* row = idx + a * K;
-        int64_t cnt = counts[a];
-        T xa[3] = {T(0), T(0), T(0)};
-        for (int k = 0; k < dim; ++k) xa[k] = x[a * dim + k];
-        for (int64_t j = 0; j < mp; j += W) {
-          V d[3];
+    }
+    const T* bxk[3] = {bx[0].data(), bx[1].data(), bx[2].data()};
+    for (const int64_t a : members) {
+      const T ra = reach[a];
+      T xa[3] = {T(0), T(0), T(0)};
+      for (int k = 0; k < dim; ++k) xa[k] = x[a * dim + k];
+      int64_t cnt = 0;
+      for (int64_t j = 0; j < m; j += W) {
+        V d[3];
 #pragma GCC unroll 3
-          for (int k = 0; k < dim; ++k) {
-            V xb;
-            std::memcpy(&xb, bxk[k] + j, sizeof(V));
-            // jax-md's mod(d + L/2, L) - L/2 is (d + L/2) - L/2 where nothing wraps (and
-            // d itself, exactly, on an axis that is not periodic: half is 0 there)
-            d[k] = ((xa[k] - xb) + half[k]) - half[k];
-          }
-          if (!nowrap) {
-            for (int k = 0; k < dim; ++k)
-              if ((periodic >> k) & 1)
-                for (int l = 0; l < W; ++l)
-                  d[k][l] = min_image_jaxmd(xa[k] - bxk[k][j + l], box[k]);
-          }
-          V r2 = d[0] * d[0];
-          if constexpr (DIM > 1) r2 += d[1] * d[1];
-          if constexpr (DIM > 2) r2 += d[2] * d[2];
-          V rb;
-          std::memcpy(&rb, br.data() + j, sizeof(V));
-          const V lim = rb > ra ? rb : rb * T(0) + ra;
-          for (unsigned bits = lane_bits(r2 < lim * lim); bits; bits &= bits - 1) {
-            const int64_t b = bi[j + __builtin_ctz(bits)];
-            if (b != a) {
-              if (cnt < K) row[cnt] = static_cast<int32_t>(b);
-              ++cnt;
+        for (int k = 0; k < dim; ++k) {
+          V xb;
+          std::memcpy(&xb, bxk[k] + j, sizeof(V));
+          d[k] = xa[k] - xb;
+          if ((periodic >> k) & 1) {
+            // jax-md's mod(d + L/2, L) - L/2 without fmod: for t = d + L/2 in [-L, 2L),
+            // fmod(t, L) is t - L (exact) at or past L and t itself below it, and jnp.mod
+            // adds L to a negative remainder; elsewhere lane by lane, as jax-md does.
+            const V t = d[k] + half[k];
+            if (any_lane((t < -box[k]) | (t >= T(2) * box[k]))) {
+              for (int l = 0; l < W; ++l) d[k][l] = min_image_jaxmd(d[k][l], box[k]);
+            } else {
+              d[k] = (t >= box[k] ? t - box[k] : (t < T(0) ? t + box[k] : t)) - half[k];
             }
           }
         }
-        counts[a] = static_cast<int32_t>(cnt);
+        V r2 = d[0] * d[0];
+        if constexpr (DIM > 1) r2 += d[1] * d[1];
+        if constexpr (DIM > 2) r2 += d[2] * d[2];
+        V rb;
+        std::memcpy(&rb, br.data() + j, sizeof(V));
+        const V lim = rb > ra ? rb : rb * T(0) + ra;
+        cnt += keep_lanes<W>(bi.data() + j, lane_bits(r2 < lim * lim),
+                             static_cast<int32_t>(a), found.data() + cnt);
       }
+      std::memcpy(idx + a * K, found.data(), sizeof(int32_t) * std::min(cnt, K));
+      counts[a] = static_cast<int32_t>(cnt);
     }
   }
 }
 
 template <ffi::DataType DT>
-ffi::Error ListRows(ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S32> cell_id,
+ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S32> cell_id,
                     ffi::Buffer<ffi::S32> ids, ffi::Buffer<DT> box, int64_t dim, int64_t gdim,
                     int64_t cells0, int64_t cells1, int64_t cells2, int64_t capacity,
                     int64_t periodic, ffi::ResultBuffer<ffi::S32> counts,
@@ -794,7 +916,7 @@ ffi::Error ListRows(ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S
   std::vector<char> visited(n, 0);
   auto run = [&](auto dtag) {
     constexpr int D = decltype(dtag)::value;
-    parallel_rows(ncells, [&](int64_t lo, int64_t hi) {
+    parallel_rows(&pool, ncells, [&](int64_t lo, int64_t hi) {
       list_cells<T, D>(x.typed_data(), reach.typed_data(), ids.typed_data(), box.typed_data(),
                        D, static_cast<int>(gdim), cells, capacity,
                        static_cast<int>(periodic), n, K, cnt, out, visited.data(), lo, hi);
@@ -818,6 +940,7 @@ ffi::Error ListRows(ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S
 #define JAXSPH_DENSITY(NAME, DT)                                                         \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Density<DT>,                                      \
                                 ffi::Ffi::Bind()                                        \
+                                    .Ctx<ffi::ThreadPool>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
@@ -840,6 +963,7 @@ ffi::Error ListRows(ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S
 #define JAXSPH_FORCES(NAME, DT)                                                          \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Forces<DT>,                                       \
                                 ffi::Ffi::Bind()                                        \
+                                    .Ctx<ffi::ThreadPool>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
@@ -871,6 +995,7 @@ JAXSPH_FORCES(jaxsph_forces_f32, ffi::F32);
 #define JAXSPH_LIST(NAME, DT)                                                            \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, ListRows<DT>,                                     \
                                 ffi::Ffi::Bind()                                        \
+                                    .Ctx<ffi::ThreadPool>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                             \
                                     .Arg<ffi::Buffer<ffi::S32>>()                       \
