@@ -9,15 +9,18 @@ C++, called from the step's compiled program through XLA's foreign function inte
   on them, a vector of pairs at a time;
 - the force pass (:func:`forces`): the pressure terms of the grad-h formulation, the
   Monaghan viscosity and the compression work; per particle, its neighbours inside either
-  support first (their fields copied out together), then their terms a vector at a time;
+  support first, then their terms, each a vector of pairs at a time (each neighbour's
+  fields read from a per-particle record, lane by lane);
 - the list's build (:func:`list_rows`, used by :meth:`jaxsph.neighbors.NeighborSearch.build`
   where the list has no large-reach set): the candidate tests of each particle's 3^dim
   cells in jax-md's cell list, cell by cell. The list is the one the ``jax.numpy`` build
   makes, entry for entry.
 
 The passes skip the list's padded slots and the pairs outside both supports, which the
-``jax.numpy`` passes evaluate in full. The work is split over the CPUs the process may run
-on (``JAXSPH_NATIVE_THREADS`` sets the number).
+``jax.numpy`` passes evaluate in full. The work is split, in blocks of rows, over the
+calling thread and XLA's own intra-op threads, as many as the CPUs the process may run on
+(``JAXSPH_NATIVE_THREADS`` sets the number); each row is summed by one of them, so the
+results do not depend on the split.
 
 The formulas are those of :mod:`jaxsph.physics.density` and :mod:`jaxsph.physics.forces`;
 the sums run in another order, so the results agree with the ``jax.numpy`` passes to
@@ -29,7 +32,7 @@ CALCFORCE at the same inputs (:func:`jaxsph.physics.forces.calcforce`). Forward 
 The source is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``)
 against the XLA headers that jaxlib ships, into ``<cache>/native/`` (:mod:`jaxsph.cache`),
 named by a hash of the source, the flags, the compiler, the CPU and jaxlib; later processes
-load that file (the first build takes about 10 s). :func:`available` says whether it can be
+load that file (the first build takes about 25 s). :func:`available` says whether it can be
 built here, and why not.
 """
 
