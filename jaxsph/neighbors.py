@@ -1204,11 +1204,16 @@ def allocate(physics: Physics, position: Array, h: Array,
     if onset and grid is not None:
         grid = replace(grid, capacity=max(grid.capacity,
                                           round_capacity(2 * previous.grid.capacity)))
-    # A set that overflowed is rebuilt with room to grow, unless the new cells hold every
-    # reach seen with ``CELL_HEADROOM`` to spare in a flow that is not a blast (a
-    # near-uniform box whose h rose by a percent or two: bigger cells serve it better).
-    roomy = grid is not None and not settings.blast and not (keep and previous.large) and (
-        CELL_HEADROOM * r_max <= grid.cell_size)
+    # An overflow of the large set (or of the cells, where there was none) makes a large
+    # set with room to grow, unless the new cells hold every reach seen with
+    # ``CELL_HEADROOM`` to spare in a flow that is not a blast and had no large set (a
+    # near-uniform box whose h rose by a percent or two: wider cells serve it better). The
+    # cells must be new ones: where the same cells overflowed, a reach grew past them a
+    # step after the states seen here, and only a large set holds it.
+    roomy = (grid is not None and not settings.blast and not (keep and previous.large)
+             and CELL_HEADROOM * r_max <= grid.cell_size
+             and not (keep and previous.grid is not None
+                      and tuple(previous.grid.cells) == tuple(grid.cells)))
     if grid is not None and (large > 0 or (full and not roomy)):
         # Large rows cost little (a stencil of cells each): be generous, since a filling
         # large set keeps filling (a blast's centre, a free surface).
