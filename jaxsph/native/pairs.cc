@@ -16,7 +16,7 @@
 //   jaxsph_list_rows: each particle's listed neighbours (within max(R_a, R_b)) among the
 //       particles of its 3^dim cells, in the jax.numpy build's order (jaxsph.neighbors).
 //
-// Rows are split over the CPUs this process may run on (std::thread). A row reads its
+// Rows are split over the CPUs this process may run on (parallel_rows). A row reads its
 // neighbours' fields by index: idx [n, K] with n on padded slots, and for the rows whose
 // neighbours continue past K the further ones in extra [M, K2], found through xrow [n]
 // (-1: none).
@@ -270,6 +270,15 @@ inline typename Lanes<T>::type floor_lanes(typename Lanes<T>::type v) {
 #endif
 }
 
+// The minimum image of W separations on axis k: unchanged where |v| < L/2, and on an axis
+// that is not periodic.
+template <typename T, int D>
+inline typename Lanes<T>::type wrap_lanes(const Geometry<T, D>& geo, int k,
+                                          typename Lanes<T>::type v) {
+  if (!geo.periodic[k]) return v;
+  return v - geo.box[k] * floor_lanes<T>(v * geo.inv_box[k] + T(0.5));
+}
+
 template <typename T>
 inline T lane_sum(typename Lanes<T>::type v) {
   T out = T(0);
@@ -379,8 +388,7 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
         for (int k = 0; k < D; ++k) {
           V xb;
           for (int l = 0; l < W; ++l) xb[l] = x[b[l] * D + k];
-          V v = xa[k] - xb;
-          if (geo.periodic[k]) v -= geo.box[k] * floor_lanes<T>(v * geo.inv_box[k] + T(0.5));
+          const V v = wrap_lanes(geo, k, xa[k] - xb);
           r2 += v * v;
         }
         std::memcpy(ro + s, &r2, sizeof(V));
@@ -441,9 +449,9 @@ struct Rec {
 };
 
 // The grad-h force pass of jaxsph.physics.forces for rows [lo, hi). Per row, phase 1 finds
-// the listed neighbours inside either support (a scalar loop that stores only their
-// indices); phase 2 evaluates their terms a vector of pairs at a time, reading each
-// neighbour's record lane by lane. Measured here on the 32^3 box (f64, one CPU): phase 1
+// the listed neighbours inside either support and stores only their indices; phase 2
+// evaluates their terms. Both go a vector of pairs at a time, reading each neighbour's
+// record lane by lane. Measured here on the 32^3 box (f64, one CPU): phase 1
 // copying every field of the kept neighbours into arrays took 33 of the pass's 37 ms (14
 // stores a slot, which the CPU retires one a cycle); before that, phase 2 pair by pair
 // took 57 ms, one branch-free loop over every slot 65 ms and that loop vectorised with
@@ -479,8 +487,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T suppo
         const auto lanes = std::make_index_sequence<W>{};
         V r2 = {};
         for (int k = 0; k < D; ++k) {
-          V v = ra[R::X + k] - gather_field<T>(rbs, R::X + k, lanes);
-          if (geo.periodic[k]) v -= geo.box[k] * floor_lanes<T>(v * geo.inv_box[k] + T(0.5));
+          const V v = wrap_lanes(geo, k, ra[R::X + k] - gather_field<T>(rbs, R::X + k, lanes));
           r2 += v * v;
         }
         const V hb = gather_field<T>(rbs, R::H, lanes);
@@ -652,8 +659,8 @@ ffi::Error dispatch(int64_t kernel, int64_t dim, F&& fn) {
 }
 
 template <ffi::DataType DT>
-ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m, ffi::Buffer<DT> h0,
-                   ffi::Buffer<ffi::S32> idx, ffi::Buffer<ffi::S32> xrow,
+ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m,
+                   ffi::Buffer<DT> h0, ffi::Buffer<ffi::S32> idx, ffi::Buffer<ffi::S32> xrow,
                    ffi::Buffer<ffi::S32> extra, ffi::Buffer<DT> box, int64_t dim,
                    int64_t kernel, double sigma, double support, double eta,
                    int64_t iterations, int64_t periodic, ffi::ResultBuffer<DT> h_out,
@@ -679,9 +686,10 @@ ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m, f
 }
 
 template <ffi::DataType DT>
-ffi::Error Forces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> m, ffi::Buffer<DT> h,
-                  ffi::Buffer<DT> rho, ffi::Buffer<DT> pa, ffi::Buffer<DT> c,
-                  ffi::Buffer<ffi::S32> idx, ffi::Buffer<ffi::S32> xrow,
+ffi::Error Forces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                  ffi::Buffer<DT> m, ffi::Buffer<DT> h, ffi::Buffer<DT> rho,
+                  ffi::Buffer<DT> pa, ffi::Buffer<DT> c, ffi::Buffer<ffi::S32> idx,
+                  ffi::Buffer<ffi::S32> xrow,
                   ffi::Buffer<ffi::S32> extra, ffi::Buffer<DT> box, ffi::Buffer<DT> alpha,
                   ffi::Buffer<DT> beta, int64_t dim, int64_t kernel, double sigma,
                   double support, int64_t periodic, int64_t viscosity,
@@ -896,8 +904,9 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
 }
 
 template <ffi::DataType DT>
-ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> reach, ffi::Buffer<ffi::S32> cell_id,
-                    ffi::Buffer<ffi::S32> ids, ffi::Buffer<DT> box, int64_t dim, int64_t gdim,
+ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> reach,
+                    ffi::Buffer<ffi::S32> cell_id, ffi::Buffer<ffi::S32> ids,
+                    ffi::Buffer<DT> box, int64_t dim, int64_t gdim,
                     int64_t cells0, int64_t cells1, int64_t cells2, int64_t capacity,
                     int64_t periodic, ffi::ResultBuffer<ffi::S32> counts,
                     ffi::ResultBuffer<ffi::S32> idx) {
