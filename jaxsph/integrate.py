@@ -471,7 +471,9 @@ def make_chunk(physics: Physics, search: NeighborSearch, n_steps: int,
     Returns ``(state, nbrs, status, bad_step, particle, detail, observed)``. Steps are no-ops
     once ``t_end`` is reached. At the first step that raises a status bit the state freezes
     (that step is discarded), so the returned state is the last good one; ``bad_step`` is the
-    number of the discarded step and ``detail`` its overflow bits. ``observed`` is
+    number of the discarded step and ``detail`` its overflow bits. The list does not freeze:
+    with a status bit set it is the discarded step's, for no further use (the driver then
+    re-allocates from the chunk's start, or stops). ``observed`` is
     ``(fields, overflow bits)`` of :func:`observe` at the returned state (``None`` without
     ``with_observe``), so that saving a frame needs no program of its own. It comes from one
     more pass of the scan body, a step of length zero whose result is kept aside: the list
@@ -537,9 +539,17 @@ def make_chunk_body(physics: Physics, search: NeighborSearch,
         keep = ((code == 0) if booting is False else (code == 0) | booting) & ~observing
         first = (code != 0) & (status == 0)
         seen = _observed(observing, s_new, nb_new, seen)
-        return (_tree_where(keep, s_new, s), _tree_where(keep, nb_new, nb),
-                status | code, jnp.where(first, s_new.step, bad_step),
-                jnp.where(first, particle, bad_particle),
+        # The list is not frozen with the state: after a status bit the driver re-allocates
+        # or stops, and never reads it. Left out of any select, the old list is dead once
+        # the step has updated it, so XLA updates it in place (with the carry donated, as
+        # the dispatched chunk does) instead of copying it at every step (117 MB at 64^3).
+        # The observing pass leaves the list as it was, but for a rebuild there: its
+        # update's h_last (the rate h grows at) is put back.
+        same = observing & (nb_new.builds == nb.builds)
+        nb_new = eqx.tree_at(lambda b: b.h_last, nb_new,
+                             jnp.where(same, nb.h_last, nb_new.h_last))
+        return (_tree_where(keep, s_new, s), nb_new, status | code,
+                jnp.where(first, s_new.step, bad_step), jnp.where(first, particle, bad_particle),
                 jnp.where(first, bits, detail), seen)
 
     return body
@@ -578,8 +588,11 @@ def chunk_start(state: SimState, nbrs: NeighborList) -> tuple:
 # asynchronous, so the host waits only at the chunk's end. Smaller and blast-like lists keep
 # the loop, measured (``jaxsph.run``, medians of 2, ms a step, loop against dispatched): Sod
 # 0.68 / 0.94, the 22^3 box (1.2 M slots) 131 / 126, Gresho 96^2 (1.5 M) 446 / 447, Sedov
-# at n = 160 (1.6 M slots, a large-reach set and compacted pairs) 136 / 158-177. Donating
-# the carry to each call was slower still (32^3: 0.31 s a step without, 0.32-0.36 with).
+# at n = 160 (1.6 M slots, a large-reach set and compacted pairs) 136 / 158-177. The
+# dispatched step's carry is donated (:func:`compile_chunk`): with the list kept out of the
+# freeze that leaves no copy of it in the step (the native passes at rest, the same
+# process: 64^3 479 -> 366 ms a step, 32^3 41 -> 37; with the freeze, donating had been
+# slower).
 DISPATCH_SLOTS = 1 << 20
 
 
@@ -596,7 +609,9 @@ def make_dispatched_chunk(compiled_body: Callable, n_steps: int,
     """:func:`make_chunk`'s chunk (the same returns) as ``n_steps`` calls of a compiled
     :func:`make_chunk_body` from the host (plus the observing step), the carry staying on
     the device: the calls queue asynchronously and nothing waits until the results are
-    read. ``compiled_body(carry, observing, params, t_end, dt_min)``, or with a booting
+    read. The carry is the chunk's own (:func:`chunk_start`'s copies), so the body may be
+    compiled with it donated (as :func:`compile_chunk` does: the list is then updated in
+    place). ``compiled_body(carry, observing, params, t_end, dt_min)``, or with a booting
     flag after these where the chunk is called with ``boot`` (``True`` or ``False``): the
     call with ``boot=True`` is the one booting step of :func:`make_chunk`."""
     start = jax.jit(chunk_start)
@@ -614,6 +629,7 @@ def make_dispatched_chunk(compiled_body: Callable, n_steps: int,
             carry = compiled_body(carry, yes, params, t_end, dt_min, *flag)
         return carry[:6] + ((carry[6] if with_observe else None),)
 
+    chunk.body = compiled_body  # the compiled step, for a look at its program
     return chunk
 
 
@@ -636,7 +652,7 @@ def compile_chunk(physics: Physics, search: NeighborSearch, n_steps: int, state:
         body = programs.compiled(
             "chunk_body", make_chunk_body(physics, search, fixed_dt),
             (jax.eval_shape(chunk_start, state, nbrs), no, params, t_end, dt_min) + flag,
-            (physics, search, fixed_dt, boot))
+            (physics, search, fixed_dt, boot), donate=(0,))
         chunk = make_dispatched_chunk(body, n_steps, with_observe)
         return partial(chunk, boot=False) if boot else chunk
     program = programs.compiled(

@@ -239,7 +239,8 @@ def program_key(name: str, args: tuple, statics: Any = ()) -> str | None:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def compiled(name: str, fn: Callable, args: tuple, statics: Any = ()) -> Callable:
+def compiled(name: str, fn: Callable, args: tuple, statics: Any = (),
+             donate: tuple[int, ...] = ()) -> Callable:
     """``jax.jit(fn).lower(*args).compile()``, loaded from the kept programs where this
     program was compiled before (in this process or, with :func:`keep_programs`, in an
     earlier one).
@@ -250,23 +251,27 @@ def compiled(name: str, fn: Callable, args: tuple, statics: Any = ()) -> Callabl
         args: example arguments (arrays or ``jax.ShapeDtypeStruct``).
         statics: every value ``fn`` closes over that changes the program (its ``repr`` is
             keyed).
+        donate: the positions of the arguments whose buffers the program may reuse for
+            its outputs (``jax.jit``'s ``donate_argnums``): the caller must not read them
+            after the call.
     """
-    key = program_key(name, args, statics)
+    key = program_key(name, args, (statics, donate) if donate else statics)
     if key is not None and key in _memo:
         _memo.move_to_end(key)
         return _memo[key]
     where = programs_dir()
     path = None if key is None or where is None else where / f"{name}-{key[:40]}{SUFFIX}"
-    prog = None if path is None else _load(path, key, lambda: _compile(fn, args, None))
+    prog = None if path is None else _load(path, key,
+                                           lambda: _compile(fn, args, None, donate))
     if prog is None:
         hits = _cache_hits()
         label = None if path is None else f"jaxsph_{name}_{key[:16]}"
-        prog = _compile(fn, args, label)
+        prog = _compile(fn, args, label, donate)
         COUNTS["compiled"] += 1
         if path is not None and _cache_hits() != hits:
             # JAX's cache served it (its file here was deleted or pruned): compile it once
             # more under a name no cache holds, to keep an executable that serializes whole
-            prog = _compile(fn, args, f"{label}_{os.urandom(4).hex()}")
+            prog = _compile(fn, args, f"{label}_{os.urandom(4).hex()}", donate)
             COUNTS["compiled"] += 1
             if _cache_hits() != hits + 1:
                 path = None
@@ -279,7 +284,7 @@ def compiled(name: str, fn: Callable, args: tuple, statics: Any = ()) -> Callabl
     return prog
 
 
-def _compile(fn: Callable, args: tuple, label: str | None):
+def _compile(fn: Callable, args: tuple, label: str | None, donate: tuple[int, ...] = ()):
     """``fn`` compiled for ``args``; with ``label``, as a program of that name.
 
     A program to be kept is named after its key, so that JAX's persistent cache, which keys
@@ -289,7 +294,7 @@ def _compile(fn: Callable, args: tuple, label: str | None):
     deleted, say), :func:`compiled` compiles it again under a fresh name
     (:func:`_cache_hits` tells)."""
     if label is None:
-        return jax.jit(fn).lower(*args).compile()
+        return jax.jit(fn, donate_argnums=donate).lower(*args).compile()
     inner = fn
 
     def fn(*a):
@@ -304,7 +309,7 @@ def _compile(fn: Callable, args: tuple, label: str | None):
     floor = getattr(jax.config, key)
     jax.config.update(key, float("inf"))
     try:
-        return jax.jit(fn).lower(*args).compile()
+        return jax.jit(fn, donate_argnums=donate).lower(*args).compile()
     finally:
         jax.config.update(key, floor)
 

@@ -50,7 +50,9 @@ def test_forced_overflow_is_recovered_and_matches_a_large_list():
 
 def test_a_chunk_observes_its_final_state_as_observe_does():
     """The fields a chunk hands out for saving (from its zero-length pass) are those of
-    :func:`observe` at the returned state, and that pass leaves the state untouched."""
+    :func:`observe` at the returned state, and that pass leaves the state and the list
+    untouched (the list's h_last too: the rate h grows at, which the next step's update
+    reads)."""
     import jax
 
     from jaxsph.integrate import bootstrap, make_chunk, make_step, observe
@@ -77,6 +79,41 @@ def test_a_chunk_observes_its_final_state_as_observe_does():
     np.testing.assert_array_equal(np.asarray(s.particles.position),
                                   np.asarray(final.particles.position))
     np.testing.assert_array_equal(np.asarray(s.derivs.accel), np.asarray(final.derivs.accel))
+    assert int(nb.builds) == int(b.builds)
+    assert not np.array_equal(np.asarray(b.h_last), np.asarray(final.particles.smoothing_length))
+    for name in ("idx", "counts", "position", "h", "margin", "h_last", "overflow"):
+        np.testing.assert_array_equal(np.asarray(getattr(nb, name)),
+                                      np.asarray(getattr(b, name)), err_msg=name)
+
+
+def test_the_dispatched_step_updates_its_list_in_place():
+    """The step the host dispatches (the driver's form for large lists) holds no copy of
+    the neighbour list: its carry is donated and the list is left out of the freeze, so
+    XLA updates it in place (a copy per step was a sixth of the 64^3 box's step). The
+    caller's state and list survive the donation: a second call from them gives the same
+    results."""
+    import re
+
+    import jax
+
+    from jaxsph.integrate import bootstrap, compile_chunk
+
+    scene = jaxsph.make_scene("uniform", dim=3, n=10, velocity_noise=0.1)
+    p, search, nbrs = jaxsph.prepare(scene.particles, scene.params, scene.physics)
+    state = bootstrap(p, nbrs, scene.params, scene.physics, search)
+    t_end, dt_min = jnp.asarray(1.0), jnp.asarray(0.0)
+    chunk = compile_chunk(scene.physics, search, 3, state, nbrs, scene.params, t_end,
+                          dt_min, dispatch=True)
+    shape = re.escape("s32[{},{}]".format(*nbrs.idx.shape))
+    hlo = chunk.body.as_text()
+    assert re.search(rf"= {shape}\S* (fusion|custom-call)\(", hlo)  # the list is in it
+    copies = [line for line in hlo.splitlines() if re.search(rf"= {shape}\S* copy\(", line)]
+    assert copies == []
+    first = chunk(state, nbrs, scene.params, t_end, dt_min)
+    assert int(first[2]) == 0 and int(first[0].step) == 3
+    again = chunk(state, nbrs, scene.params, t_end, dt_min)
+    for a, b in zip(jax.tree.leaves(first[:2]), jax.tree.leaves(again[:2]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @pytest.mark.slow

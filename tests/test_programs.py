@@ -342,3 +342,26 @@ def test_a_warm_process_lowers_no_program(tmp_path):
     assert [name.split("_")[1] for name in first["lowered"]] == ["chunk"]
     assert second["lowered"] == []
     assert second["programs"] == {"loaded": first["programs"]["compiled"], "compiled": 0}
+
+
+def test_a_kept_program_keeps_its_donated_arguments(kept):
+    """A program compiled with donated arguments (the dispatched step's carry) donates them
+    when loaded from its file too, and only those: a donation the loaded program lost
+    would bring back the list's copy at every step; one it gained would destroy the
+    caller's arrays."""
+    def f(carry, x):
+        return carry[0] + x, carry[1] * 2.0
+
+    args = ((jnp.zeros(64), jnp.ones(64)), jnp.asarray(1.0))
+    key = programs.program_key("donating", args, ((), (0,)))
+    assert key != programs.program_key("donating", args, ())  # donation is in the key
+    for source in ("compiled", "loaded"):
+        programs.clear_memory()
+        before = programs.COUNTS[source]
+        prog = programs.compiled("donating", f, args, donate=(0,))
+        assert programs.COUNTS[source] == before + 1, source  # the second one from its file
+        carry, x = (jnp.zeros(64), jnp.ones(64)), jnp.asarray(1.0)
+        out = prog(carry, x)
+        assert all(a.is_deleted() for a in carry) and not x.is_deleted(), source
+        np.testing.assert_array_equal(np.asarray(out[0]), np.ones(64))
+        np.testing.assert_array_equal(np.asarray(out[1]), np.full(64, 2.0))
