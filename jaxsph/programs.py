@@ -262,7 +262,7 @@ def compiled(name: str, fn: Callable, args: tuple, statics: Any = (),
     where = programs_dir()
     path = None if key is None or where is None else where / f"{name}-{key[:40]}{SUFFIX}"
     prog = None if path is None else _load(path, key,
-                                           lambda: _compile(fn, args, None, donate))
+                                           lambda: _compile(fn, args, None, donate), donate)
     if prog is None:
         hits = _cache_hits()
         label = None if path is None else f"jaxsph_{name}_{key[:16]}"
@@ -333,16 +333,21 @@ def _cache_hits() -> int:
 class _Checked:
     """A loaded program whose first call is waited for: where it fails to run (an
     executable that does not hold all it needs), its file is dropped and the program is
-    compiled afresh, so a bad file costs a compile rather than the run."""
+    compiled afresh, so a bad file costs a compile rather than the run. The donated
+    arguments (``donate``) of that first call are copies, so that the retry still has
+    them."""
 
-    def __init__(self, prog, path: Path, recompile: Callable):
+    def __init__(self, prog, path: Path, recompile: Callable, donate: tuple[int, ...] = ()):
         self.prog, self.path, self.recompile, self.checked = prog, path, recompile, False
+        self.donate = donate
 
     def __call__(self, *args):
         if self.checked:
             return self.prog(*args)
+        first = tuple(jax.tree.map(lambda a: a.copy(), a) if i in self.donate else a
+                      for i, a in enumerate(args))
         try:
-            out = jax.block_until_ready(self.prog(*args))
+            out = jax.block_until_ready(self.prog(*first))
         except jax.errors.JaxRuntimeError:
             try:
                 self.path.unlink()
@@ -387,7 +392,7 @@ class _Unpickler(pickle.Unpickler):
 MAX_BYTES = 1 << 29  # the kept programs' total size; the least recently used go past it
 
 
-def _load(path: Path, key: str, recompile: Callable):
+def _load(path: Path, key: str, recompile: Callable, donate: tuple[int, ...] = ()):
     """The program kept at ``path`` (None where there is none, or it is unreadable,
     truncated, not this key's or from another build: it is then compiled again)."""
     from jax.experimental import serialize_executable
@@ -413,7 +418,7 @@ def _load(path: Path, key: str, recompile: Callable):
     except OSError:
         pass
     COUNTS["loaded"] += 1
-    return _Checked(prog, path, recompile)
+    return _Checked(prog, path, recompile, donate)
 
 
 def _keep(prog, path: Path, key: str) -> None:

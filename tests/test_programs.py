@@ -360,8 +360,39 @@ def test_a_kept_program_keeps_its_donated_arguments(kept):
         before = programs.COUNTS[source]
         prog = programs.compiled("donating", f, args, donate=(0,))
         assert programs.COUNTS[source] == before + 1, source  # the second one from its file
-        carry, x = (jnp.zeros(64), jnp.ones(64)), jnp.asarray(1.0)
-        out = prog(carry, x)
-        assert all(a.is_deleted() for a in carry) and not x.is_deleted(), source
-        np.testing.assert_array_equal(np.asarray(out[0]), np.ones(64))
-        np.testing.assert_array_equal(np.asarray(out[1]), np.full(64, 2.0))
+        for call in range(2):  # a loaded program's first call is checked on copies
+            carry, x = (jnp.zeros(64), jnp.ones(64)), jnp.asarray(1.0)
+            out = prog(carry, x)
+            if call or source == "compiled":
+                assert all(a.is_deleted() for a in carry), source
+            assert not x.is_deleted(), source
+            np.testing.assert_array_equal(np.asarray(out[0]), np.ones(64))
+            np.testing.assert_array_equal(np.asarray(out[1]), np.full(64, 2.0))
+
+
+def test_a_donating_program_that_fails_on_its_first_call_is_retried_with_its_arguments(
+        kept, monkeypatch):
+    """A loaded program whose first call fails after taking its donated arguments (their
+    buffers gone) is compiled again and run on the caller's arrays: that first call was
+    given copies of them."""
+    from jax.experimental import serialize_executable
+
+    def f(carry, x):
+        return carry[0] * x + carry[1], carry[1]
+
+    args = ((jnp.arange(8.0), jnp.ones(8)), jnp.asarray(2.0))
+    programs.compiled("donating2", f, args, donate=(0,))
+    programs.clear_memory()
+
+    def broken(carry, x):
+        for a in carry:
+            a.delete()  # as a donating call would
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_multiply not found")
+
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", lambda *a, **k: broken)
+    before = programs.COUNTS["failed"]
+    prog = programs.compiled("donating2", f, args, donate=(0,))
+    carry = (jnp.arange(8.0), jnp.ones(8))
+    out = prog(carry, jnp.asarray(2.0))
+    assert programs.COUNTS["failed"] == before + 1
+    np.testing.assert_array_equal(np.asarray(out[0]), 2.0 * np.arange(8.0) + 1.0)
