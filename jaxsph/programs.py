@@ -344,7 +344,7 @@ class _Checked:
     def __call__(self, *args):
         if self.checked:
             return self.prog(*args)
-        first = tuple(jax.tree.map(lambda a: a.copy(), a) if i in self.donate else a
+        first = tuple(jax.tree.map(lambda leaf: leaf.copy(), a) if i in self.donate else a
                       for i, a in enumerate(args))
         try:
             out = jax.block_until_ready(self.prog(*first))
