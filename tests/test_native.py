@@ -116,6 +116,35 @@ def test_rows_that_continue_past_the_first_block():
     assert float(jnp.max(jnp.abs(c.density - b.density))) > 1e-3 * float(jnp.max(b.density))
 
 
+def test_padded_slots_among_a_rows_neighbours_add_nothing():
+    """A list whose rows hold padded slots (n) between their neighbours, not only after
+    them: the native passes skip them (the force pass's vectors read a blank record there,
+    which must not count: it lies at the origin, within reach of the corner's particles)."""
+    p, params, nbrs, xla, nat = _state(dim=3, n=8)
+    idx = np.asarray(nbrs.idx)
+    n, K = idx.shape
+    assert float(np.min(np.linalg.norm(np.asarray(p.position), axis=1))) < float(
+        np.max(p.smoothing_length))  # a particle near the blank record's place
+    gappy = np.full((n, 2 * K), n, np.int32)
+    gappy[:, 0::2] = idx  # each listed neighbour followed by a padded slot
+    nb = eqx.tree_at(lambda x: x.idx, nbrs, jnp.asarray(gappy))
+    whole, gaps = _forces(p, params, nbrs, nat), _forces(p, params, nb, nat)
+    _compare(whole, gaps, 1e-13)
+    _compare(_forces(p, params, nb, xla), gaps, 1e-12)
+    # the force pass alone, from the same fields: it keeps the same neighbours in the same
+    # order, so bit for bit the same, its largest |mu| a row included
+    physics = nat[0]
+    none, extra = jnp.full((n,), -1, jnp.int32), jnp.full((1, 1), n, jnp.int32)
+    box = jnp.asarray(physics.box, p.mass.dtype)
+    rng = np.random.default_rng(2)
+    pa, c = (jnp.asarray(rng.uniform(0.5, 1.5, n)) for _ in range(2))
+    passes = [native.forces(p.position, p.velocity, p.mass, whole.smoothing_length,
+                            whole.density, pa, c, jnp.asarray(i), none, extra, box,
+                            params.alpha, params.beta, physics) for i in (idx, gappy)]
+    for a, b in zip(*passes, strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_momentum_is_conserved_and_nonfinite_values_propagate():
     p, params, nbrs, _, nat = _state(dim=3, n=8)
     d = _forces(p, params, nbrs, nat)

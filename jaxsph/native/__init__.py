@@ -10,7 +10,7 @@ C++, called from the step's compiled program through XLA's foreign function inte
 - the force pass (:func:`forces`): the pressure terms of the grad-h formulation, the
   Monaghan viscosity and the compression work; per particle, its neighbours inside either
   support first, then their terms, each a vector of pairs at a time (each neighbour's
-  fields read from a per-particle record, lane by lane);
+  fields read from a per-particle record, four fields at a time);
 - the list's build (:func:`list_rows`, used by :meth:`jaxsph.neighbors.NeighborSearch.build`
   where the list has no large-reach set): the candidate tests of each particle's 3^dim
   cells in jax-md's cell list, cell by cell. The list is the one the ``jax.numpy`` build

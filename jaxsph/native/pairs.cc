@@ -31,6 +31,7 @@
 #include <cstring>
 #include <limits>
 #include <memory>
+#include <new>
 #include <type_traits>
 #include <utility>
 
@@ -195,6 +196,23 @@ struct Lists {
     return cnt;
   }
 
+  // Asks for row a's slots to be brought into the cache ahead of their use: a row is read
+  // from its end first (used), which the CPU's own prefetching does not foresee. (GCC 12
+  // drops a loop of __builtin_prefetch as dead code, hence the asm.)
+  inline void prefetch(int64_t a) const {
+    if (a >= n) return;
+    const int32_t* row = idx + a * K;
+    for (int64_t s = 0; s < K; s += 64 / sizeof(int32_t)) touch(row + s);
+    touch(row + K - 1);
+  }
+  static inline void touch(const int32_t* p) {
+#if defined(__x86_64__)
+    asm volatile("prefetcht0 %0" : : "m"(*p));
+#else
+    __builtin_prefetch(p);
+#endif
+  }
+
   // Calls fn(slots, count) for each segment of row a's slots: its K, then its further ones.
   template <typename F>
   inline void segments(int64_t a, F&& fn) const {
@@ -257,6 +275,60 @@ inline typename Lanes<T>::type gather_field(const T* const* rb, int f,
                                             std::index_sequence<I...>) {
   return typename Lanes<T>::type{rb[I][f]...};
 }
+
+// Four consecutive fields f..f+3 of the records rb[0..W-1] as four vectors, out[j][l] =
+// rb[l][f + j]: one load of the four a record, then a transpose in registers (with AVX2),
+// against four loads and the inserts to build each vector lane by lane.
+template <typename T>
+inline void gather4(const T* const* rb, int f, typename Lanes<T>::type out[4]) {
+  using V = typename Lanes<T>::type;
+#if defined(__AVX2__)
+  if constexpr (sizeof(T) == 8) {
+    const __m256d r0 = _mm256_loadu_pd(reinterpret_cast<const double*>(rb[0] + f));
+    const __m256d r1 = _mm256_loadu_pd(reinterpret_cast<const double*>(rb[1] + f));
+    const __m256d r2 = _mm256_loadu_pd(reinterpret_cast<const double*>(rb[2] + f));
+    const __m256d r3 = _mm256_loadu_pd(reinterpret_cast<const double*>(rb[3] + f));
+    const __m256d t0 = _mm256_unpacklo_pd(r0, r1), t1 = _mm256_unpackhi_pd(r0, r1);
+    const __m256d t2 = _mm256_unpacklo_pd(r2, r3), t3 = _mm256_unpackhi_pd(r2, r3);
+    out[0] = (V)_mm256_permute2f128_pd(t0, t2, 0x20);
+    out[1] = (V)_mm256_permute2f128_pd(t1, t3, 0x20);
+    out[2] = (V)_mm256_permute2f128_pd(t0, t2, 0x31);
+    out[3] = (V)_mm256_permute2f128_pd(t1, t3, 0x31);
+    return;
+  } else {
+    __m256 t[4];
+    for (int l = 0; l < 4; ++l) {
+      const __m128 lo = _mm_loadu_ps(reinterpret_cast<const float*>(rb[l] + f));
+      const __m128 hi = _mm_loadu_ps(reinterpret_cast<const float*>(rb[l + 4] + f));
+      t[l] = _mm256_insertf128_ps(_mm256_castps128_ps256(lo), hi, 1);
+    }
+    const __m256 u0 = _mm256_unpacklo_ps(t[0], t[1]), u1 = _mm256_unpackhi_ps(t[0], t[1]);
+    const __m256 u2 = _mm256_unpacklo_ps(t[2], t[3]), u3 = _mm256_unpackhi_ps(t[2], t[3]);
+    out[0] = (V)_mm256_shuffle_ps(u0, u2, 0x44);
+    out[1] = (V)_mm256_shuffle_ps(u0, u2, 0xEE);
+    out[2] = (V)_mm256_shuffle_ps(u1, u3, 0x44);
+    out[3] = (V)_mm256_shuffle_ps(u1, u3, 0xEE);
+    return;
+  }
+#endif
+  for (int j = 0; j < 4; ++j)
+    for (int l = 0; l < Lanes<T>::count; ++l) out[j][l] = rb[l][f + j];
+}
+
+// Storage of records, aligned to a cache line so that no record's group of four fields
+// (gather4) straddles two lines.
+template <typename T>
+struct Records {
+  T* data = nullptr;
+  explicit Records(size_t count) {
+    const size_t bytes = (count * sizeof(T) + 63) / 64 * 64;
+    data = static_cast<T*>(std::aligned_alloc(64, bytes > 0 ? bytes : 64));
+    if (data == nullptr) throw std::bad_alloc();
+  }
+  ~Records() { std::free(data); }
+  Records(const Records&) = delete;
+  Records& operator=(const Records&) = delete;
+};
 
 // floor of each lane (one instruction with AVX2's instruction set).
 template <typename T>
@@ -356,13 +428,14 @@ inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t self, int32
 // sums took a quarter less, the split cost more than that.)
 template <int KID, int D, typename T>
 void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T* m,
-                  const T* h0, T sigma, T eta, int iterations, T* h_out, T* rho_out,
+                  const T* xm, const T* h0, T sigma, T eta, int iterations, T* h_out, T* rho_out,
                   T* drho_out, T* rel_out, int64_t lo, int64_t hi) {
   using V = typename Lanes<T>::type;
   constexpr int W = Lanes<T>::count;
   std::vector<T> rs, ms;
   const T f0 = shape<KID, D, T>(T(0)).f;
   for (int64_t a = lo; a < hi; ++a) {
+    L.prefetch(a + 2);
     const size_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad;
     if (rs.size() < most) {
       rs.resize(most);
@@ -376,19 +449,21 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
       at += cnt;
       // a padded slot reads particle a itself, with no mass: it adds exactly nothing
       int64_t s = 0;
-      for (; s + W <= cnt; s += W) {  // W pairs at a time, each lane's fields loaded alone
-        int64_t b[W];
-        V mv;
+      for (; s + W <= cnt; s += W) {  // W pairs at a time, from the records xm
+        const T* rbs[W];
+        bool valid[W];
         for (int l = 0; l < W; ++l) {
-          const bool valid = slots[s + l] < L.n;
-          b[l] = valid ? slots[s + l] : a;
-          mv[l] = valid ? m[b[l]] : T(0);
+          valid[l] = slots[s + l] < L.n;
+          rbs[l] = xm + (valid[l] ? slots[s + l] : a) * 4;
         }
+        V f[4];
+        gather4<T>(rbs, 0, f);
+        V mv = f[3];
+        for (int l = 0; l < W; ++l)
+          if (!valid[l]) mv[l] = T(0);
         V r2 = {};
         for (int k = 0; k < D; ++k) {
-          V xb;
-          for (int l = 0; l < W; ++l) xb[l] = x[b[l] * D + k];
-          const V v = wrap_lanes(geo, k, xa[k] - xb);
+          const V v = wrap_lanes(geo, k, xa[k] - f[k]);
           r2 += v * v;
         }
         std::memcpy(ro + s, &r2, sizeof(V));
@@ -440,24 +515,32 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
   }
 }
 
-// Per-particle record of the force pass: what a row reads of each neighbour, together.
+// Per-particle record of the force pass: what a row reads of each neighbour, together, in
+// groups of four fields (gather4). The first group holds what the test against the
+// supports reads (the position and h), the others the rest.
 template <int D>
 struct Rec {
-  static constexpr int X = 0, V = D, H = 2 * D, IH = 2 * D + 1, PA = 2 * D + 2, C = 2 * D + 3,
-                       RHO = 2 * D + 4, M = 2 * D + 5, G = 2 * D + 6;
-  static constexpr int SIZE = ((2 * D + 7) + 3) / 4 * 4;
+  static constexpr int X = 0, H = D, V = 4, IH = 4 + D, PA = 5 + D, C = 6 + D, RHO = 7 + D,
+                       M = 8 + D, G = 9 + D;
+  static constexpr int SIZE = (G + 1 + 3) / 4 * 4;
+  // the groups gather4 reads; G alone in a last group is read by itself
+  static constexpr int GROUPS = G % 4 == 0 ? G / 4 : SIZE / 4;
 };
 
 // The grad-h force pass of jaxsph.physics.forces for rows [lo, hi). Per row, phase 1 finds
 // the listed neighbours inside either support and stores only their indices; phase 2
-// evaluates their terms. Both go a vector of pairs at a time, reading each neighbour's
-// record lane by lane. Measured here on the 32^3 box (f64, one CPU): phase 1
+// evaluates their terms. Both go a vector of pairs at a time, reading the neighbours'
+// records four fields at a time (gather4); phase 1 keeps its indices with a shuffle
+// (keep_lanes), and a row's slots are asked for two rows ahead (Lists::prefetch). At
+// 64^3, against reading the records lane by lane with a branch per kept slot and no
+// prefetch: 181 -> 123 ms a pass in f64, 111 -> 84 in f32 (medians of 7, the two in one
+// process, 2 CPUs), the results bit for bit the same. Measured earlier on the 32^3 box (f64, one CPU): phase 1
 // copying every field of the kept neighbours into arrays took 33 of the pass's 37 ms (14
 // stores a slot, which the CPU retires one a cycle); before that, phase 2 pair by pair
 // took 57 ms, one branch-free loop over every slot 65 ms and that loop vectorised with
 // AVX2 gathers 72 ms.
 template <int KID, int D, typename T>
-void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T support,
+void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T support,
                 bool viscosity, T alpha, T beta, T* accel, T* dedt, T* mu_max, int64_t lo,
                 int64_t hi) {
   using R = Rec<D>;
@@ -465,38 +548,39 @@ void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T suppo
   constexpr int W = Lanes<T>::count;
   const T grow = T(1) + T(16) * std::numeric_limits<T>::epsilon();
   const T visc = viscosity ? T(1) : T(0);
-  std::vector<int64_t> nb;
+  const int32_t n32 = static_cast<int32_t>(L.n);
+  const Geometry<T, D> geo = geometry;  // a copy: the stores to nb cannot change it
+  std::vector<int32_t> nb;
   for (int64_t a = lo; a < hi; ++a) {
     const T* ra = rec + a * R::SIZE;
     const T ha = ra[R::H], iha = ra[R::IH], pa_a = ra[R::PA], c_a = ra[R::C],
             rho_a = ra[R::RHO], g_a = ra[R::G];
-    const int64_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad;
+    L.prefetch(a + 2);
+    const int64_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad + W;
     if (static_cast<int64_t>(nb.size()) < most) nb.resize(most);
     int64_t cnt = 0;
     L.segments(a, [&](const int32_t* slots, int64_t width) {
       int64_t s = 0;
       for (; s + W <= width; s += W) {  // W slots at a time, each lane's record read alone
-        int64_t b[W];
-        bool valid[W];
         const T* rbs[W];
-        for (int l = 0; l < W; ++l) {
-          valid[l] = slots[s + l] < L.n;
-          b[l] = valid[l] ? slots[s + l] : a;
-          rbs[l] = rec + b[l] * R::SIZE;
+        unsigned valid = 0;
+        for (int l = 0; l < W; ++l) {  // a padded slot (n) reads the blank record n
+          const int32_t b = std::min(slots[s + l], n32);
+          valid |= unsigned(b < n32) << l;
+          rbs[l] = rec + int64_t(b) * R::SIZE;
         }
-        const auto lanes = std::make_index_sequence<W>{};
+        V f0[4];
+        gather4<T>(rbs, 0, f0);
         V r2 = {};
         for (int k = 0; k < D; ++k) {
-          const V v = wrap_lanes(geo, k, ra[R::X + k] - gather_field<T>(rbs, R::X + k, lanes));
+          const V v = wrap_lanes(geo, k, ra[R::X + k] - f0[R::X + k]);
           r2 += v * v;
         }
-        const V hb = gather_field<T>(rbs, R::H, lanes);
+        const V hb = f0[R::H];
         const V reach = support * (hb > ha ? hb : ha + V{});
-        const unsigned out = lane_bits(r2 > reach * reach * grow);
-        for (int l = 0; l < W; ++l) {
-          nb[cnt] = b[l];
-          cnt += valid[l] & !((out >> l) & 1u);
-        }
+        // outside both supports: all zero (a NaN distance is kept)
+        const unsigned in = ~lane_bits(r2 > reach * reach * grow) & valid;
+        cnt += keep_lanes<W>(slots + s, in, -1, nb.data() + cnt);
       }
       for (; s < width; ++s) {
         const int64_t b = slots[s];
@@ -511,12 +595,12 @@ void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T suppo
         }
         const T hb = rb[R::H];
         const T reach = support * (ha > hb ? ha : hb);
-        nb[cnt] = b;
+        nb[cnt] = static_cast<int32_t>(b);
         cnt += !(r2 > reach * reach * grow);  // outside both supports: all zero (NaN kept)
       }
     });
     const int64_t real = cnt;
-    for (; cnt % kPad; ++cnt) nb[cnt] = a;  // the row itself, massless: exactly nothing
+    for (; cnt % kPad; ++cnt) nb[cnt] = static_cast<int32_t>(a);  // massless: exactly nothing
     T va[3] = {T(0), T(0), T(0)}, xa[3] = {T(0), T(0), T(0)};
     for (int k = 0; k < D; ++k) {
       va[k] = ra[R::V + k];
@@ -526,17 +610,20 @@ void force_rows(const Lists& L, const Geometry<T, D>& geo, const T* rec, T suppo
     V ax = zero, ay = zero, az = zero, de = zero, mu_top = zero;
     for (int64_t p = 0; p < cnt; p += W) {
       const T* rbs[W];
-      for (int l = 0; l < W; ++l) rbs[l] = rec + nb[p + l] * R::SIZE;
-      const auto lanes = std::make_index_sequence<W>{};
+      for (int l = 0; l < W; ++l) rbs[l] = rec + int64_t(nb[p + l]) * R::SIZE;
+      V F[4 * R::GROUPS + 1];
+      for (int g = 0; g < R::GROUPS; ++g) gather4<T>(rbs, 4 * g, F + 4 * g);
+      if constexpr (R::G >= 4 * R::GROUPS)
+        F[R::G] = gather_field<T>(rbs, R::G, std::make_index_sequence<W>{});
       V d[3] = {zero, zero, zero}, vb[3] = {zero, zero, zero};
       for (int k = 0; k < D; ++k) {
-        d[k] = xa[k] - gather_field<T>(rbs, R::X + k, lanes);
-        vb[k] = gather_field<T>(rbs, R::V + k, lanes);
+        d[k] = xa[k] - F[R::X + k];
+        vb[k] = F[R::V + k];
       }
-      const V hb = gather_field<T>(rbs, R::H, lanes), ihb = gather_field<T>(rbs, R::IH, lanes);
-      const V gb = gather_field<T>(rbs, R::G, lanes), pab = gather_field<T>(rbs, R::PA, lanes);
-      const V cb = gather_field<T>(rbs, R::C, lanes), rhob = gather_field<T>(rbs, R::RHO, lanes);
-      V mb = gather_field<T>(rbs, R::M, lanes);
+      const V hb = F[R::H], ihb = F[R::IH];
+      const V gb = F[R::G], pab = F[R::PA];
+      const V cb = F[R::C], rhob = F[R::RHO];
+      V mb = F[R::M];
       if (p + W > real) {  // the padding's lanes carry no mass
         for (int l = 0; l < W; ++l)
           if (p + l >= real) mb[l] = T(0);
@@ -622,7 +709,8 @@ void fill_records(const T* x, const T* v, const T* m, const T* h, const T* rho, 
     out[R::RHO] = rho[a];
     out[R::M] = m[a];
     out[R::G] = sigma * ipow<T, D + 2>(ih);  // (1/r) dW/dr = G f'(q)/q
-    for (int k = 2 * D + 7; k < R::SIZE; ++k) out[k] = T(0);
+    for (int k = D + 1; k < 4; ++k) out[k] = T(0);
+    for (int k = R::G + 1; k < R::SIZE; ++k) out[k] = T(0);
   }
 }
 
@@ -676,8 +764,16 @@ ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m,
   return dispatch(kernel, dim, [&](auto ktag, auto dtag) {
     constexpr int KID = decltype(ktag)::value, D = decltype(dtag)::value;
     auto geo = make_geometry<T, D>(box.typed_data(), periodic);
+    Records<T> store(static_cast<size_t>(n) * 4);
+    T* xm = store.data;
     parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
-      density_rows<KID, D, T>(L, geo, x.typed_data(), m.typed_data(), h0.typed_data(),
+      for (int64_t a = lo; a < hi; ++a) {
+        for (int k = 0; k < 4; ++k) xm[a * 4 + k] = k < D ? x.typed_data()[a * D + k] : T(0);
+        xm[a * 4 + 3] = m.typed_data()[a];
+      }
+    });
+    parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
+      density_rows<KID, D, T>(L, geo, x.typed_data(), m.typed_data(), xm, h0.typed_data(),
                               T(sigma), T(eta), static_cast<int>(iterations),
                               h_out->typed_data(), rho_out->typed_data(),
                               drho_out->typed_data(), rel_out->typed_data(), lo, hi);
@@ -705,14 +801,17 @@ ffi::Error Forces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
   return dispatch(kernel, dim, [&](auto ktag, auto dtag) {
     constexpr int KID = decltype(ktag)::value, D = decltype(dtag)::value;
     auto geo = make_geometry<T, D>(box.typed_data(), periodic);
-    std::vector<T> rec(static_cast<size_t>(n) * Rec<D>::SIZE);
+    // one record a particle, and a blank one (index n) that padded slots read
+    Records<T> store(static_cast<size_t>(n + 1) * Rec<D>::SIZE);
+    T* rec = store.data;
+    std::fill(rec + n * Rec<D>::SIZE, rec + (n + 1) * Rec<D>::SIZE, T(0));
     parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
       fill_records<KID, D, T>(x.typed_data(), v.typed_data(), m.typed_data(), h.typed_data(),
                               rho.typed_data(), pa.typed_data(), c.typed_data(), T(sigma),
-                              rec.data(), lo, hi);
+                              rec, lo, hi);
     });
     parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
-      force_rows<KID, D, T>(L, geo, rec.data(), T(support), viscosity != 0, a_v, b_v,
+      force_rows<KID, D, T>(L, geo, rec, T(support), viscosity != 0, a_v, b_v,
                             accel->typed_data(), dedt->typed_data(), mu_max->typed_data(),
                             lo, hi);
     });
