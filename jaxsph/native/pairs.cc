@@ -31,6 +31,7 @@
 #include <cstring>
 #include <limits>
 #include <memory>
+#include <mutex>
 #include <new>
 #include <type_traits>
 #include <utility>
@@ -315,17 +316,70 @@ inline void gather4(const T* const* rb, int f, typename Lanes<T>::type out[4]) {
     for (int l = 0; l < Lanes<T>::count; ++l) out[j][l] = rb[l][f + j];
 }
 
+// Scratch memory kept between calls. A pass's records (33 MB at 64^3 in f64) were fresh
+// pages at every call otherwise, which the kernel zeroes as they are first touched. Holds
+// at most kKeep blocks (the largest) once they are given back.
+class ScratchPool {
+ public:
+  void* take(size_t bytes) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      size_t best = free_.size();
+      for (size_t i = 0; i < free_.size(); ++i)
+        if (free_[i].second >= bytes && (best == free_.size() || free_[i].second < free_[best].second))
+          best = i;
+      if (best < free_.size()) {
+        void* p = free_[best].first;
+        sizes_.push_back(free_[best]);
+        free_.erase(free_.begin() + static_cast<std::ptrdiff_t>(best));
+        return p;
+      }
+    }
+    void* p = std::aligned_alloc(64, bytes);
+    if (p == nullptr) throw std::bad_alloc();
+    std::lock_guard<std::mutex> lock(mu_);
+    sizes_.emplace_back(p, bytes);
+    return p;
+  }
+  void give(void* p) {
+    std::lock_guard<std::mutex> lock(mu_);
+    for (size_t i = 0; i < sizes_.size(); ++i) {
+      if (sizes_[i].first != p) continue;
+      free_.push_back(sizes_[i]);
+      sizes_.erase(sizes_.begin() + static_cast<std::ptrdiff_t>(i));
+      break;
+    }
+    while (free_.size() > kKeep) {  // the smallest goes
+      size_t small = 0;
+      for (size_t i = 1; i < free_.size(); ++i)
+        if (free_[i].second < free_[small].second) small = i;
+      std::free(free_[small].first);
+      free_.erase(free_.begin() + static_cast<std::ptrdiff_t>(small));
+    }
+  }
+
+ private:
+  static constexpr size_t kKeep = 2;
+  std::mutex mu_;
+  std::vector<std::pair<void*, size_t>> free_;   // given back, ready for reuse
+  std::vector<std::pair<void*, size_t>> sizes_;  // taken: each block's size
+};
+
+ScratchPool& scratch() {
+  static ScratchPool* pool = new ScratchPool();  // never destroyed: no order at exit
+  return *pool;
+}
+
 // Storage of records, aligned to a cache line so that no record's group of four fields
-// (gather4) straddles two lines.
+// (gather4) straddles two lines; taken from the scratch pool.
 template <typename T>
 struct Records {
   T* data = nullptr;
   explicit Records(size_t count) {
-    const size_t bytes = (count * sizeof(T) + 63) / 64 * 64;
-    data = static_cast<T*>(std::aligned_alloc(64, bytes > 0 ? bytes : 64));
-    if (data == nullptr) throw std::bad_alloc();
+    const size_t bytes = std::max<size_t>((count * sizeof(T) + 63) / 64 * 64, 64);
+    data = static_cast<T*>(scratch().take(bytes));
   }
-  ~Records() { std::free(data); }
+  ~Records() { scratch().give(data); }
   Records(const Records&) = delete;
   Records& operator=(const Records&) = delete;
 };
@@ -927,7 +981,11 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
   std::vector<int64_t> members;
   members.reserve(capacity);
   T half[3] = {T(0), T(0), T(0)};  // L/2 on the periodic axes, 0 on the others
-  for (int k = 0; k < dim; ++k) half[k] = ((periodic >> k) & 1) ? T(0.5) * box[k] : T(0);
+  T side[3] = {T(0), T(0), T(0)};  // the box, copied (see `out` below)
+  for (int k = 0; k < dim; ++k) {
+    half[k] = ((periodic >> k) & 1) ? T(0.5) * box[k] : T(0);
+    side[k] = box[k];
+  }
   for (int64_t f = c_lo; f < c_hi; ++f) {
     members.clear();
     const int32_t* own = ids + f * capacity;
@@ -962,7 +1020,12 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
       br[m] = T(0);
       bi[m] = static_cast<int32_t>(n);
     }
-    const T* bxk[3] = {bx[0].data(), bx[1].data(), bx[2].data()};
+    // locals, not members: keep_lanes's stores may alias anything, so values read
+    // through memory would be read again after each of them
+    const T* const bxk[3] = {bx[0].data(), bx[1].data(), bx[2].data()};
+    const T* const brd = br.data();
+    const int32_t* const bid = bi.data();
+    int32_t* const out = found.data();
     for (const int64_t a : members) {
       const T ra = reach[a];
       T xa[3] = {T(0), T(0), T(0)};
@@ -980,10 +1043,10 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
             // fmod(t, L) is t - L (exact) at or past L and t itself below it, and jnp.mod
             // adds L to a negative remainder; elsewhere lane by lane, as jax-md does.
             const V t = d[k] + half[k];
-            if (any_lane((t < -box[k]) | (t >= T(2) * box[k]))) {
-              for (int l = 0; l < W; ++l) d[k][l] = min_image_jaxmd(d[k][l], box[k]);
+            if (any_lane((t < -side[k]) | (t >= T(2) * side[k]))) {
+              for (int l = 0; l < W; ++l) d[k][l] = min_image_jaxmd(d[k][l], side[k]);
             } else {
-              d[k] = (t >= box[k] ? t - box[k] : (t < T(0) ? t + box[k] : t)) - half[k];
+              d[k] = (t >= side[k] ? t - side[k] : (t < T(0) ? t + side[k] : t)) - half[k];
             }
           }
         }
@@ -991,12 +1054,12 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
         if constexpr (DIM > 1) r2 += d[1] * d[1];
         if constexpr (DIM > 2) r2 += d[2] * d[2];
         V rb;
-        std::memcpy(&rb, br.data() + j, sizeof(V));
+        std::memcpy(&rb, brd + j, sizeof(V));
         const V lim = rb > ra ? rb : rb * T(0) + ra;
-        cnt += keep_lanes<W>(bi.data() + j, lane_bits(r2 < lim * lim),
-                             static_cast<int32_t>(a), found.data() + cnt);
+        cnt += keep_lanes<W>(bid + j, lane_bits(r2 < lim * lim), static_cast<int32_t>(a),
+                             out + cnt);
       }
-      std::memcpy(idx + a * K, found.data(), sizeof(int32_t) * std::min(cnt, K));
+      std::memcpy(idx + a * K, out, sizeof(int32_t) * std::min(cnt, K));
       counts[a] = static_cast<int32_t>(cnt);
     }
   }
