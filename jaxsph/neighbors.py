@@ -300,6 +300,12 @@ class NeighborSearch:
         displacements): a pair's distance changes by at most ``|d_a - d_b| <= |d_a - u| +
         |d_b - u|`` for any ``u``, so the half-skin argument holds unchanged, and a flow
         advected as a whole (a moving square, a shear layer's mean) does not rebuild."""
+        if self.physics.pair_kernels == "native":  # one pass, not several over [n, dim]
+            from . import native
+
+            return native.needs_rebuild(
+                position, h, nbrs,
+                0.5 * self.settings.skin * self.physics.kernel_obj.support, self.physics)
         disp, _ = make_space(self.physics)
         d = disp(position, nbrs.position)
         d = d - 0.5 * (jnp.max(d, axis=0, keepdims=True) + jnp.min(d, axis=0, keepdims=True))

@@ -255,6 +255,57 @@ def test_the_native_list_build_gives_the_same_list(dim, n):
                                                                  np.asarray(nbrs.idx))
 
 
+@pytest.mark.parametrize("case", ["3-D m4", "2-D sedov", "1-D sod open"])
+def test_the_native_rebuild_test_decides_as_the_xla_one(case):
+    """NeighborSearch.needs_rebuild in one native pass: the jax.numpy test's decision on
+    states around both of its limits (motion past half a skin, h grown past sqrt(margin)),
+    through the periodic wrap, and with NaN positions or h."""
+    p, params, nbrs, xla, nat = _state(**CASES[case])
+    physics = nat[0]
+    box = np.asarray(physics.box)
+    per = np.asarray(jaxsph.boundary.periodic_axes(physics.boundary))
+    half = 0.5 * 0.1 * 2.0 * float(np.max(np.asarray(nbrs.margin))) * float(
+        np.max(np.asarray(nbrs.h)))
+    rng = np.random.default_rng(3)
+    x0, h0 = np.asarray(p.position), np.asarray(p.smoothing_length)
+    f_x, f_n = jax.jit(xla[1].needs_rebuild), jax.jit(nat[1].needs_rebuild)
+    decided = []
+    for trial in range(40):
+        x, h = x0.copy(), h0.copy()
+        i = rng.integers(p.n)
+        if trial % 2:  # one particle moved by about its half skin times the search's own
+            skin = float(nat[1].settings.skin) / 0.1
+            x[i] += rng.normal(size=x.shape[1]) * rng.uniform(0.5, 3.0) * half * skin
+        else:  # one particle's h grown by about sqrt(margin)
+            h[i] *= np.sqrt(float(nbrs.margin[i])) * rng.uniform(0.98, 1.02)
+        x += rng.uniform(-0.2, 0.2, x.shape[1]) * box * per  # the whole set advected
+        x = np.where(per, np.mod(x, box), x)
+        if trial == 38:
+            x[i, 0] = np.nan
+        if trial == 39:
+            h[i] = np.nan
+        a = bool(f_x(jnp.asarray(x), jnp.asarray(h), nbrs))
+        b = bool(f_n(jnp.asarray(x), jnp.asarray(h), nbrs))
+        assert a == b, (trial, a, b)
+        decided.append(a)
+    assert any(decided) and not all(decided)
+    # NaN as jnp.max and jnp.maximum carry it: a NaN position makes its axis's mid-range
+    # NaN (no motion on that axis counts), a NaN h_last makes the h test's rate NaN
+    x = x0.copy()
+    x[1] += 3.0 * half * float(nat[1].settings.skin) / 0.1
+    x[2, 0] = np.nan
+    if x.shape[1] == 1:
+        assert not bool(f_x(jnp.asarray(x), jnp.asarray(h0), nbrs))
+    assert bool(f_x(jnp.asarray(x), jnp.asarray(h0), nbrs)) == bool(
+        f_n(jnp.asarray(x), jnp.asarray(h0), nbrs))
+    h = h0.copy()
+    h[4] *= 1.2
+    stale = eqx.tree_at(lambda nb: nb.h_last, nbrs, nbrs.h_last.at[4].set(jnp.nan))
+    assert not bool(f_x(jnp.asarray(x0), jnp.asarray(h), stale))
+    assert not bool(f_n(jnp.asarray(x0), jnp.asarray(h), stale))
+    assert bool(f_n(jnp.asarray(x0), jnp.asarray(h), nbrs))
+
+
 @pytest.mark.slow
 def test_a_3d_run_matches_the_xla_passes():
     """A short 3-D run with list rebuilds (native list build and pair kernels)."""

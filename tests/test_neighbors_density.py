@@ -99,8 +99,15 @@ def test_neighbor_list_matches_brute_force(dim, method, boundary, spread):
     del support
 
 
-def test_a_list_is_rebuilt_only_past_half_a_skin():
-    physics = Physics(dim=2, box=(1.0, 1.0))
+@pytest.mark.parametrize("pair_kernels", ["xla", "native"])
+def test_a_list_is_rebuilt_only_past_half_a_skin(pair_kernels):
+    if pair_kernels == "native":
+        from jaxsph import native
+
+        ok, why = native.available()
+        if not ok:
+            pytest.skip(f"native pair kernels unavailable: {why}")
+    physics = Physics(dim=2, box=(1.0, 1.0), pair_kernels=pair_kernels)
     pos = np.random.default_rng(0).uniform(0, 1, (700, 2))
     h = np.full(700, 0.03)
     search, nbrs = allocate(physics, jnp.asarray(pos), jnp.asarray(h))

@@ -53,7 +53,8 @@ FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-f
          "-pthread")
 KERNEL_IDS = {"m4": 0, "m6": 1, "wendland_c2": 2}
 _TARGETS = ("jaxsph_density_f64", "jaxsph_density_f32", "jaxsph_forces_f64",
-            "jaxsph_forces_f32", "jaxsph_list_rows_f64", "jaxsph_list_rows_f32")
+            "jaxsph_forces_f32", "jaxsph_list_rows_f64", "jaxsph_list_rows_f32",
+            "jaxsph_moved_f64", "jaxsph_moved_f32")
 
 _lock = threading.Lock()
 _state: dict = {}
@@ -235,3 +236,24 @@ def list_rows(position, reach, cell_id, id_buffer, capacity: int, cells, K: int,
                 gdim=np.int64(gdim), cells0=np.int64(cells[0]), cells1=np.int64(cells[1]),
                 cells2=np.int64(cells[2]), capacity=np.int64(capacity),
                 periodic=np.int64(_periodic_mask(physics)))
+
+
+def needs_rebuild(position, h, nbrs, half_skin: float, physics):
+    """:meth:`jaxsph.neighbors.NeighborSearch.needs_rebuild` in one pass over the particles
+    (two: the mid-range of the displacements, then the tests): a bool scalar. The same
+    arithmetic as the ``jax.numpy`` test; ``half_skin`` is ``0.5 * skin * support``. Its
+    inputs carry no derivatives (the decision has none)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    load()
+    sg = jax.lax.stop_gradient
+    dt = position.dtype
+    call = jax.ffi.ffi_call(f"jaxsph_moved_{_suffix(dt)}", jax.ShapeDtypeStruct((), jnp.int32),
+                            vmap_method="sequential")
+    out = call(sg(position), sg(nbrs.position).astype(dt), sg(h), sg(nbrs.h).astype(dt),
+               sg(nbrs.h_last).astype(dt), sg(nbrs.margin).astype(dt),
+               jnp.asarray(physics.box, dt), periodic=np.int64(_periodic_mask(physics)),
+               half_skin=np.float64(half_skin))
+    return out != 0

@@ -1106,6 +1106,66 @@ ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> rea
   return ffi::Error::Success();
 }
 
+// jaxsph.neighbors.NeighborSearch.needs_rebuild: whether a particle moved past half its
+// skin since the build, measured from the mid-range of all the displacements, or its h
+// one step ahead at its present rate passes sqrt(margin) times its h at the build. The
+// jax.numpy test's arithmetic in its order (the displacement as jax-md's, min_image_jaxmd;
+// a NaN compares false, and a NaN displacement on an axis makes that axis's mid-range NaN,
+// as jnp.max and jnp.min do). One pass to find the mid-range, one to test.
+template <ffi::DataType DT>
+ffi::Error Moved(ffi::Buffer<DT> x, ffi::Buffer<DT> x0, ffi::Buffer<DT> h, ffi::Buffer<DT> h0,
+                 ffi::Buffer<DT> h_last, ffi::Buffer<DT> margin, ffi::Buffer<DT> box,
+                 int64_t periodic, double half_skin, ffi::ResultBuffer<ffi::S32> out) {
+  using T = ffi::NativeType<DT>;
+  auto dims = x.dimensions();
+  if (dims.size() != 2 || dims[1] < 1 || dims[1] > 3)
+    return ffi::Error::InvalidArgument("position must be [n, dim], dim 1 to 3");
+  const int64_t n = dims[0], D = dims[1];
+  const T* xp = x.typed_data();
+  const T* x0p = x0.typed_data();
+  T side[3] = {T(0), T(0), T(0)};
+  for (int64_t k = 0; k < D; ++k) side[k] = box.typed_data()[k];
+  const T nan = std::numeric_limits<T>::quiet_NaN();
+  auto disp = [&](int64_t a, int64_t k) {
+    const T v = xp[a * D + k] - x0p[a * D + k];
+    return ((periodic >> k) & 1) ? min_image_jaxmd(v, side[k]) : v;
+  };
+  T top[3], low[3];
+  bool bad[3] = {false, false, false};
+  for (int64_t k = 0; k < D; ++k) {
+    top[k] = -std::numeric_limits<T>::infinity();
+    low[k] = std::numeric_limits<T>::infinity();
+  }
+  for (int64_t a = 0; a < n; ++a)
+    for (int64_t k = 0; k < D; ++k) {
+      const T v = disp(a, k);
+      bad[k] |= v != v;
+      top[k] = v > top[k] ? v : top[k];
+      low[k] = v < low[k] ? v : low[k];
+    }
+  T mid[3] = {T(0), T(0), T(0)};
+  for (int64_t k = 0; k < D; ++k) mid[k] = bad[k] ? nan : T(0.5) * (top[k] + low[k]);
+  const T c = static_cast<T>(half_skin);
+  const T* hp = h.typed_data();
+  const T* h0p = h0.typed_data();
+  const T* hl = h_last.typed_data();
+  const T* mp = margin.typed_data();
+  bool any = false;
+  for (int64_t a = 0; a < n && !any; ++a) {
+    T moved2 = T(0);
+    for (int64_t k = 0; k < D; ++k) {
+      const T v = disp(a, k) - mid[k];
+      moved2 += v * v;
+    }
+    const T half = c * mp[a] * h0p[a];
+    const T rate = hp[a] / hl[a];
+    const T ahead = hp[a] * (rate != rate ? nan : (rate > T(1) ? rate : T(1)));
+    any = (moved2 > half * half) || (ahead > std::sqrt(mp[a]) * h0p[a]);
+  }
+  out->typed_data()[0] = any ? 1 : 0;
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define JAXSPH_DENSITY(NAME, DT)                                                         \
@@ -1184,3 +1244,20 @@ JAXSPH_FORCES(jaxsph_forces_f32, ffi::F32);
 
 JAXSPH_LIST(jaxsph_list_rows_f64, ffi::F64);
 JAXSPH_LIST(jaxsph_list_rows_f32, ffi::F32);
+
+#define JAXSPH_MOVED(NAME, DT)                                                           \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Moved<DT>,                                        \
+                                ffi::Ffi::Bind()                                        \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                             \
+                                    .Attr<int64_t>("periodic")                          \
+                                    .Attr<double>("half_skin")                          \
+                                    .Ret<ffi::Buffer<ffi::S32>>())
+
+JAXSPH_MOVED(jaxsph_moved_f64, ffi::F64);
+JAXSPH_MOVED(jaxsph_moved_f32, ffi::F32);
