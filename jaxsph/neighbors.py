@@ -666,7 +666,7 @@ def _build(search: NeighborSearch, position: Array, h: Array, margin) -> dict:
 
             counts, idx = native.list_rows(position, reach, cl.particle_cell_id,
                                            cl.id_buffer, grid.capacity, grid.cells, K,
-                                           search.physics)
+                                           search.physics, grid.origin, grid.extent)
         else:
             counts, idx = _row_chunks(small, n, K, 3 ** dim * grid.capacity,
                                       search.physics.row_chunk)

@@ -237,15 +237,34 @@ def test_a_missing_or_failing_compiler_is_reported(monkeypatch, tmp_path):
     assert not list(tmp_path.rglob("*.so"))
 
 
-@pytest.mark.parametrize("dim,n", [(3, 12), (2, 48)])
-def test_the_native_list_build_gives_the_same_list(dim, n):
+@pytest.mark.parametrize("kw", [dict(dim=3, n=12), dict(dim=3, n=24), dict(dim=2, n=48),
+                                dict(dim=2, n=32, open=True)],
+                         ids=["3-D 3 cells", "3-D 7 cells", "2-D", "2-D open"])
+def test_the_native_list_build_gives_the_same_list(kw):
     """The small rows' candidate tests in native code, on jax-md's cell list: the same
-    entries in the same order as the jax.numpy build, on positions moved off the lattice."""
-    p, params, nbrs, xla, nat = _state(dim=dim, n=n)
+    entries in the same order as the jax.numpy build, on positions moved off the lattice
+    (across the periodic sides; past the open sides). With 3 cells a side the
+    cells one below and one above are the same one's images; with more, a member skips the
+    cells beyond its reach (which must not change the list)."""
+    if kw.pop("open", False):  # open sides: a grid wider than the box, its origin below 0
+        from jaxsph.neighbors import NeighborSettings
+
+        sc = jaxsph.make_scene("uniform", velocity_noise=0.1, **kw)
+        physics = sc.physics.replace(boundary="open")
+        p, search, nbrs = jaxsph.prepare(sc.particles, sc.params, physics,
+                                         settings=NeighborSettings(method="cell"))
+        assert min(search.grid.origin) < 0.0
+        xla, nat = ((physics.replace(pair_kernels=k), dataclasses.replace(
+            search, physics=physics.replace(pair_kernels=k))) for k in ("xla", "native"))
+    else:
+        p, params, nbrs, xla, nat = _state(**kw)
     assert xla[1].grid is not None and not xla[1].large
     rng = np.random.default_rng(2)
-    x = jnp.asarray(np.mod(np.asarray(p.position) + rng.normal(0, 0.3 / n, p.position.shape),
-                           1.0))
+    box = np.asarray(xla[0].box)
+    per = np.asarray(jaxsph.boundary.periodic_axes(xla[0].boundary))
+    x = np.asarray(p.position) + rng.normal(0, 0.3, p.position.shape) * np.asarray(
+        p.smoothing_length)[:, None]
+    x = jnp.asarray(np.where(per, np.mod(x, box), x))
     a = jax.jit(xla[1].build)(x, p.smoothing_length, nbrs)
     b = jax.jit(nat[1].build)(x, p.smoothing_length, nbrs)
     assert np.array_equal(np.asarray(a.idx), np.asarray(b.idx))

@@ -13,8 +13,9 @@ C++, called from the step's compiled program through XLA's foreign function inte
   fields read from a per-particle record, four fields at a time);
 - the list's build (:func:`list_rows`, used by :meth:`jaxsph.neighbors.NeighborSearch.build`
   where the list has no large-reach set): the candidate tests of each particle's 3^dim
-  cells in jax-md's cell list, cell by cell. The list is the one the ``jax.numpy`` build
-  makes, entry for entry.
+  cells in jax-md's cell list, cell by cell, each particle skipping the neighbouring
+  cells that lie beyond every reach; the rebuild test (:func:`needs_rebuild`) in one pass.
+  The list is the one the ``jax.numpy`` build makes, entry for entry.
 
 The passes skip the list's padded slots and the pairs outside both supports, which the
 ``jax.numpy`` passes evaluate in full. The work is split, in blocks of rows, over the
@@ -214,11 +215,14 @@ def forces(position, velocity, mass, h, rho, pa, c, idx, xrow, extra, box, alpha
                 viscosity=np.int64(physics.viscosity is not None), **_common(physics))
 
 
-def list_rows(position, reach, cell_id, id_buffer, capacity: int, cells, K: int, physics):
+def list_rows(position, reach, cell_id, id_buffer, capacity: int, cells, K: int, physics,
+              origin=None, extent=None):
     """The neighbour list's small rows from jax-md's cell list (``cell_id [n, gdim]``,
     ``id_buffer``): ``(counts [n], idx [n, K])``, each row's listed pairs (candidates within
     ``max(R_a, R_b)``) in the order of :func:`jaxsph.neighbors._row_chunks`, the first K of
-    them, ``n`` past its count."""
+    them, ``n`` past its count. ``origin`` and ``extent`` (the grid's, per axis) place the
+    cells, so that a member skips the neighbouring cells whose faces lie beyond every reach
+    (without them, none is skipped); the list is the same either way."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -227,6 +231,12 @@ def list_rows(position, reach, cell_id, id_buffer, capacity: int, cells, K: int,
     n, dim = position.shape
     gdim = cell_id.shape[1]
     cells = tuple(int(c) for c in cells) + (1,) * (3 - len(cells))
+    if origin is None or extent is None:
+        origin, size = (0.0,) * 3, (0.0,) * 3  # no cell geometry: no cell is skipped
+    else:
+        size = tuple(float(e) / c for e, c in zip(extent, cells, strict=False))
+        origin = tuple(float(o) for o in origin)
+    origin, size = origin + (0.0,) * (3 - len(origin)), size + (0.0,) * (3 - len(size))
     shapes = (jax.ShapeDtypeStruct((n,), jnp.int32), jax.ShapeDtypeStruct((n, K), jnp.int32))
     call = jax.ffi.ffi_call(f"jaxsph_list_rows_{_suffix(position.dtype)}", shapes,
                             vmap_method="sequential")
@@ -235,7 +245,9 @@ def list_rows(position, reach, cell_id, id_buffer, capacity: int, cells, K: int,
                 jnp.asarray(physics.box, position.dtype), dim=np.int64(dim),
                 gdim=np.int64(gdim), cells0=np.int64(cells[0]), cells1=np.int64(cells[1]),
                 cells2=np.int64(cells[2]), capacity=np.int64(capacity),
-                periodic=np.int64(_periodic_mask(physics)))
+                periodic=np.int64(_periodic_mask(physics)),
+                **{f"origin{k}": np.float64(origin[k]) for k in range(3)},
+                **{f"size{k}": np.float64(size[k]) for k in range(3)})
 
 
 def needs_rebuild(position, h, nbrs, half_skin: float, physics):

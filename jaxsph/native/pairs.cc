@@ -960,12 +960,17 @@ void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t
 // cell's thread only). Measured on the 32^3 box: 55 ms a build with a branch per match
 // found, which the CPU mispredicts (12 % of the candidates match); at 64^3 (25 particles a
 // cell) padding each cell's run instead of the whole took a fifth longer (0.47 against
-// 0.37 s a build in f64, the same process).
+// 0.37 s a build in f64, the same process). A member skips the runs of the neighbouring
+// cells whose faces lie beyond its reach and the run's largest (about a quarter of the
+// candidates: corner and edge cells); whole vectors are still tested, so a skipped run's
+// lanes that share one with a tested run are tested, and fail. Measured on the box (the
+// same list): 32^3 43.7 -> 36.6 ms a build, 64^3 418 -> 339 ms in f64 and 362 -> 311 in
+// f32 (medians, the two in one process, 2 CPUs).
 template <typename T, int DIM>
 void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, int,
-                int gdim, const int64_t* cells, int64_t capacity, int periodic, int64_t n,
-                int64_t K, int32_t* counts, int32_t* idx, char* visited, int64_t c_lo,
-                int64_t c_hi) {
+                int gdim, const int64_t* cells, const double* origin, const double* size,
+                int64_t capacity, int periodic, int64_t n, int64_t K, int32_t* counts,
+                int32_t* idx, char* visited, int64_t c_lo, int64_t c_hi) {
   using V = typename Lanes<T>::type;
   constexpr int W = Lanes<T>::count;
   constexpr int dim = DIM;
@@ -980,6 +985,20 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
   std::vector<int32_t> found(room + W);
   std::vector<int64_t> members;
   members.reserve(capacity);
+  // Each neighbouring cell's run of candidates: where it starts and ends, its largest
+  // reach, and whether all its particles lie in that cell (so that the cell's faces bound
+  // their distance from a member).
+  int64_t run_lo[27], run_hi[27];
+  T run_reach[27];
+  bool run_in[27];
+  T org[3] = {T(0), T(0), T(0)}, side_c[3] = {T(0), T(0), T(0)}, tol[3] = {T(0), T(0), T(0)};
+  bool faces[3] = {false, false, false};  // axes whose cell faces can bound a distance
+  for (int k = 0; k < dim; ++k) {
+    org[k] = static_cast<T>(origin[k]);
+    side_c[k] = static_cast<T>(size[k]);
+    tol[k] = T(1e-4) * side_c[k];
+    faces[k] = cells[k] >= 3 && side_c[k] > T(0);
+  }
   T half[3] = {T(0), T(0), T(0)};  // L/2 on the periodic axes, 0 on the others
   T side[3] = {T(0), T(0), T(0)};  // the box, copied (see `out` below)
   for (int k = 0; k < dim; ++k) {
@@ -1000,20 +1019,35 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
     int64_t m = 0;
     for (int s = 0; s < ns; ++s) {
       int64_t flat = 0;
+      T lo_face[3] = {T(0), T(0), T(0)};
       for (int k = 0; k < gdim; ++k) {
         int64_t c = (coord[k] + shifts[s][k]) % cells[k];
         if (c < 0) c += cells[k];
         flat += c * mult[k];
+        if (k < dim) lo_face[k] = org[k] + T(c) * side_c[k];
       }
+      run_lo[s] = m;
+      T top = T(0);
+      bool in = true;
       const int32_t* slot = ids + flat * capacity;
       for (int64_t j = 0; j < capacity; ++j) {
         const int32_t b = slot[j];
         if (b >= n) continue;
-        for (int k = 0; k < dim; ++k) bx[k][m] = x[int64_t(b) * dim + k];
-        br[m] = reach[b];
+        for (int k = 0; k < dim; ++k) {
+          const T v = x[int64_t(b) * dim + k];
+          bx[k][m] = v;
+          // false for NaN: a NaN position never lets its run be skipped
+          in &= !faces[k] || (v >= lo_face[k] - tol[k] && v <= lo_face[k] + side_c[k] + tol[k]);
+        }
+        const T r = reach[b];
+        top = (r > top || r != r) ? r : top;
+        br[m] = r;
         bi[m] = b;
         ++m;
       }
+      run_hi[s] = m;
+      run_reach[s] = top;
+      run_in[s] = in;
     }
     for (; m % W; ++m) {  // padded once, at the end: NaN positions are never within reach
       for (int k = 0; k < dim; ++k) bx[k][m] = std::numeric_limits<T>::quiet_NaN();
@@ -1026,38 +1060,66 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
     const T* const brd = br.data();
     const int32_t* const bid = bi.data();
     int32_t* const out = found.data();
+    T own_lo[3] = {T(0), T(0), T(0)};
+    for (int k = 0; k < dim; ++k) own_lo[k] = org[k] + T(coord[k]) * side_c[k];
     for (const int64_t a : members) {
       const T ra = reach[a];
       T xa[3] = {T(0), T(0), T(0)};
       for (int k = 0; k < dim; ++k) xa[k] = x[a * dim + k];
+      // The gap from a to the cells one below (0), level with (1) and one above (2) its
+      // own on each axis: a lower bound on the distance to any particle in them (through
+      // the periodic wrap too: with 3 or more cells an axis, the adjacent image is the
+      // nearest), less the tolerance of the particles' place in their cells.
+      T gap[3][3] = {};
+      for (int k = 0; k < dim; ++k) {
+        const T u = xa[k] - own_lo[k];
+        if (!faces[k] || !(u >= -tol[k] && u <= side_c[k] + tol[k])) continue;
+        gap[k][0] = std::max(u - T(2) * tol[k], T(0));
+        gap[k][2] = std::max(side_c[k] - u - T(2) * tol[k], T(0));
+      }
+      bool skip[27];
+      for (int s = 0; s < ns; ++s) {
+        T d2 = T(0);
+        for (int k = 0; k < dim; ++k) d2 += gap[k][shifts[s][k] + 1] * gap[k][shifts[s][k] + 1];
+        const T lim = run_reach[s] > ra ? run_reach[s] : ra;
+        skip[s] = run_in[s] && d2 > lim * lim * T(1.0001);  // false for a NaN reach
+      }
       int64_t cnt = 0;
-      for (int64_t j = 0; j < m; j += W) {
-        V d[3];
+      int64_t next = 0;  // the first candidate not yet tested
+      for (int s = 0; s < ns; ++s) {
+        if (skip[s] || run_hi[s] <= next) continue;
+        // whole vectors from the one holding the run's start: the lanes of a skipped run
+        // that share them are tested too, and fail
+        int64_t j = std::max(next, run_lo[s] / W * W);
+        for (; j < run_hi[s]; j += W) {
+          V d[3];
 #pragma GCC unroll 3
-        for (int k = 0; k < dim; ++k) {
-          V xb;
-          std::memcpy(&xb, bxk[k] + j, sizeof(V));
-          d[k] = xa[k] - xb;
-          if ((periodic >> k) & 1) {
-            // jax-md's mod(d + L/2, L) - L/2 without fmod: for t = d + L/2 in [-L, 2L),
-            // fmod(t, L) is t - L (exact) at or past L and t itself below it, and jnp.mod
-            // adds L to a negative remainder; elsewhere lane by lane, as jax-md does.
-            const V t = d[k] + half[k];
-            if (any_lane((t < -side[k]) | (t >= T(2) * side[k]))) {
-              for (int l = 0; l < W; ++l) d[k][l] = min_image_jaxmd(d[k][l], side[k]);
-            } else {
-              d[k] = (t >= side[k] ? t - side[k] : (t < T(0) ? t + side[k] : t)) - half[k];
+          for (int k = 0; k < dim; ++k) {
+            V xb;
+            std::memcpy(&xb, bxk[k] + j, sizeof(V));
+            d[k] = xa[k] - xb;
+            if ((periodic >> k) & 1) {
+              // jax-md's mod(d + L/2, L) - L/2 without fmod: for t = d + L/2 in [-L, 2L),
+              // fmod(t, L) is t - L (exact) at or past L and t itself below it, and jnp.mod
+              // adds L to a negative remainder; elsewhere lane by lane, as jax-md does.
+              const V t = d[k] + half[k];
+              if (any_lane((t < -side[k]) | (t >= T(2) * side[k]))) {
+                for (int l = 0; l < W; ++l) d[k][l] = min_image_jaxmd(d[k][l], side[k]);
+              } else {
+                d[k] = (t >= side[k] ? t - side[k] : (t < T(0) ? t + side[k] : t)) - half[k];
+              }
             }
           }
+          V r2 = d[0] * d[0];
+          if constexpr (DIM > 1) r2 += d[1] * d[1];
+          if constexpr (DIM > 2) r2 += d[2] * d[2];
+          V rb;
+          std::memcpy(&rb, brd + j, sizeof(V));
+          const V lim = rb > ra ? rb : rb * T(0) + ra;
+          cnt += keep_lanes<W>(bid + j, lane_bits(r2 < lim * lim), static_cast<int32_t>(a),
+                               out + cnt);
         }
-        V r2 = d[0] * d[0];
-        if constexpr (DIM > 1) r2 += d[1] * d[1];
-        if constexpr (DIM > 2) r2 += d[2] * d[2];
-        V rb;
-        std::memcpy(&rb, brd + j, sizeof(V));
-        const V lim = rb > ra ? rb : rb * T(0) + ra;
-        cnt += keep_lanes<W>(bid + j, lane_bits(r2 < lim * lim), static_cast<int32_t>(a),
-                             out + cnt);
+        next = j;
       }
       std::memcpy(idx + a * K, out, sizeof(int32_t) * std::min(cnt, K));
       counts[a] = static_cast<int32_t>(cnt);
@@ -1070,7 +1132,9 @@ ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> rea
                     ffi::Buffer<ffi::S32> cell_id, ffi::Buffer<ffi::S32> ids,
                     ffi::Buffer<DT> box, int64_t dim, int64_t gdim,
                     int64_t cells0, int64_t cells1, int64_t cells2, int64_t capacity,
-                    int64_t periodic, ffi::ResultBuffer<ffi::S32> counts,
+                    int64_t periodic, double origin0, double origin1, double origin2,
+                    double size0, double size1, double size2,
+                    ffi::ResultBuffer<ffi::S32> counts,
                     ffi::ResultBuffer<ffi::S32> idx) {
   using T = ffi::NativeType<DT>;
   const int64_t n = reach.dimensions()[0];
@@ -1079,6 +1143,7 @@ ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> rea
   if (dim < 1 || dim > 3 || gdim < dim || gdim > 3)
     return ffi::Error::InvalidArgument("bad grid dimensions");
   const int64_t cells[3] = {cells0, cells1, cells2};
+  const double origin[3] = {origin0, origin1, origin2}, size[3] = {size0, size1, size2};
   int32_t* cnt = counts->typed_data();
   int32_t* out = idx->typed_data();
   std::fill(cnt, cnt + n, 0);
@@ -1089,7 +1154,7 @@ ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> rea
     constexpr int D = decltype(dtag)::value;
     parallel_rows(&pool, ncells, [&](int64_t lo, int64_t hi) {
       list_cells<T, D>(x.typed_data(), reach.typed_data(), ids.typed_data(), box.typed_data(),
-                       D, static_cast<int>(gdim), cells, capacity,
+                       D, static_cast<int>(gdim), cells, origin, size, capacity,
                        static_cast<int>(periodic), n, K, cnt, out, visited.data(), lo, hi);
     });
   };
@@ -1239,6 +1304,12 @@ JAXSPH_FORCES(jaxsph_forces_f32, ffi::F32);
                                     .Attr<int64_t>("cells2")                            \
                                     .Attr<int64_t>("capacity")                          \
                                     .Attr<int64_t>("periodic")                          \
+                                    .Attr<double>("origin0")                            \
+                                    .Attr<double>("origin1")                            \
+                                    .Attr<double>("origin2")                            \
+                                    .Attr<double>("size0")                              \
+                                    .Attr<double>("size1")                              \
+                                    .Attr<double>("size2")                              \
                                     .Ret<ffi::Buffer<ffi::S32>>()                       \
                                     .Ret<ffi::Buffer<ffi::S32>>())
 
