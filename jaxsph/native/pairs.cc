@@ -479,7 +479,10 @@ inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t self, int32
 // g(h) = rho(h) - m (eta / h)^d, each limited to a factor of 2, and the sums at the result.
 // (Splitting the pairs as they are read into those inside 1.05 times the support and the
 // rest, so that the sums near the first h skip the rest, was tried on the 32^3 box: the
-// sums took a quarter less, the split cost more than that.)
+// sums took a quarter less, the split cost more than that. Tried again with the records
+// read four fields at a time and the split by shuffles (kept lanes stored together), at
+// 1.02 times the support (a third of the pairs out): the pass 5 % slower in f64, 12 % in
+// f32.)
 template <int KID, int D, typename T>
 void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T* m,
                   const T* xm, const T* h0, T sigma, T eta, int iterations, T* h_out, T* rho_out,
