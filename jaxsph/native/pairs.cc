@@ -11,10 +11,12 @@
 //       viscosity (alpha, beta) and the compression work: dv/dt, de/dt and each row's
 //       max |mu_ab| inside the support.
 //
-// and the list build's candidate tests on jax-md's cell list:
+// and the list's build and its rebuild test:
 //
 //   jaxsph_list_rows: each particle's listed neighbours (within max(R_a, R_b)) among the
-//       particles of its 3^dim cells, in the jax.numpy build's order (jaxsph.neighbors).
+//       particles of its 3^dim cells in jax-md's cell list, in the jax.numpy build's order
+//       (jaxsph.neighbors).
+//   jaxsph_moved: NeighborSearch.needs_rebuild's decision.
 //
 // Rows are split over the CPUs this process may run on (parallel_rows). A row reads its
 // neighbours' fields by index: idx [n, K] with n on padded slots, and for the rows whose
