@@ -328,7 +328,8 @@ class ScratchPool {
       std::lock_guard<std::mutex> lock(mu_);
       size_t best = free_.size();
       for (size_t i = 0; i < free_.size(); ++i)
-        if (free_[i].second >= bytes && (best == free_.size() || free_[i].second < free_[best].second))
+        if (free_[i].second >= bytes &&
+            (best == free_.size() || free_[i].second < free_[best].second))
           best = i;
       if (best < free_.size()) {
         void* p = free_[best].first;
@@ -487,8 +488,8 @@ inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t self, int32
 // f32.)
 template <int KID, int D, typename T>
 void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T* m,
-                  const T* xm, const T* h0, T sigma, T eta, int iterations, T* h_out, T* rho_out,
-                  T* drho_out, T* rel_out, int64_t lo, int64_t hi) {
+                  const T* xm, const T* h0, T sigma, T eta, int iterations, T* h_out,
+                  T* rho_out, T* drho_out, T* rel_out, int64_t lo, int64_t hi) {
   using V = typename Lanes<T>::type;
   constexpr int W = Lanes<T>::count;
   std::vector<T> rs, ms;
@@ -593,11 +594,11 @@ struct Rec {
 // (keep_lanes), and a row's slots are asked for two rows ahead (Lists::prefetch). At
 // 64^3, against reading the records lane by lane with a branch per kept slot and no
 // prefetch: 181 -> 123 ms a pass in f64, 111 -> 84 in f32 (medians of 7, the two in one
-// process, 2 CPUs), the results bit for bit the same. Measured earlier on the 32^3 box (f64, one CPU): phase 1
-// copying every field of the kept neighbours into arrays took 33 of the pass's 37 ms (14
-// stores a slot, which the CPU retires one a cycle); before that, phase 2 pair by pair
-// took 57 ms, one branch-free loop over every slot 65 ms and that loop vectorised with
-// AVX2 gathers 72 ms.
+// process, 2 CPUs), the results bit for bit the same. Measured earlier on the 32^3 box
+// (f64, one CPU): phase 1 copying every field of the kept neighbours into arrays took 33
+// of the pass's 37 ms (14 stores a slot, which the CPU retires one a cycle); before that,
+// phase 2 pair by pair took 57 ms, one branch-free loop over every slot 65 ms and that
+// loop vectorised with AVX2 gathers 72 ms.
 template <int KID, int D, typename T>
 void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T support,
                 bool viscosity, T alpha, T beta, T* accel, T* dedt, T* mu_max, int64_t lo,
