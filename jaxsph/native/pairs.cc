@@ -621,7 +621,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
     int64_t cnt = 0;
     L.segments(a, [&](const int32_t* slots, int64_t width) {
       int64_t s = 0;
-      for (; s + W <= width; s += W) {  // W slots at a time, each lane's record read alone
+      for (; s + W <= width; s += W) {  // W slots at a time, their records' first groups
         const T* rbs[W];
         unsigned valid = 0;
         for (int l = 0; l < W; ++l) {  // a padded slot (n) reads the blank record n
