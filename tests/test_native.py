@@ -23,14 +23,14 @@ FIELDS = ("accel", "dedt", "density", "pressure", "sound_speed", "smoothing_leng
           "dt", "h_residual")
 
 
-def _state(scene="uniform", noise=0.1, **kw):
+def _state(scene="uniform", noise=0.1, precision=None, **kw):
     """A scene's prepared particles, its physics with each pair_kernels, and both lists'
     searches (the same list). On the uniform lattice the velocities and the internal
     energies carry noise (10 %): the pressure forces of a lattice at one pressure vanish."""
     if scene == "uniform":
         kw.setdefault("velocity_noise", noise)
     sc = jaxsph.make_scene(scene, **kw)
-    physics = sc.physics
+    physics = sc.physics if precision is None else sc.physics.replace(precision=precision)
     params = sc.params.astype(physics.dtype)
     p, search, nbrs = jaxsph.prepare(sc.particles, params, physics)
     if scene == "uniform":
@@ -238,14 +238,20 @@ def test_a_missing_or_failing_compiler_is_reported(monkeypatch, tmp_path):
 
 
 @pytest.mark.parametrize("kw", [dict(dim=3, n=12), dict(dim=3, n=24), dict(dim=2, n=48),
-                                dict(dim=2, n=32, open=True)],
-                         ids=["3-D 3 cells", "3-D 7 cells", "2-D", "2-D open"])
+                                dict(dim=2, n=32, open=True), dict(dim=3, n=24, edges=True),
+                                dict(dim=3, n=24, precision="f32", edges=True)],
+                         ids=["3-D 3 cells", "3-D 7 cells", "2-D", "2-D open", "3-D edges",
+                              "3-D edges f32"])
 def test_the_native_list_build_gives_the_same_list(kw):
     """The small rows' candidate tests in native code, on jax-md's cell list: the same
     entries in the same order as the jax.numpy build, on positions moved off the lattice
     (across the periodic sides; past the open sides). With 3 cells a side the
     cells one below and one above are the same one's images; with more, a member skips the
-    cells beyond its reach (which must not change the list)."""
+    cells beyond its reach (which must not change the list), and a cell whose particles
+    all lie inside their cells takes each neighbouring cell's image from its shift. "edges":
+    one position NaN, and coordinates exactly at the box's far side (a particle that lies
+    outside the cell it is listed in)."""
+    edges = kw.pop("edges", False)
     if kw.pop("open", False):  # open sides: a grid wider than the box, its origin below 0
         from jaxsph.neighbors import NeighborSettings
 
@@ -264,7 +270,14 @@ def test_the_native_list_build_gives_the_same_list(kw):
     per = np.asarray(jaxsph.boundary.periodic_axes(xla[0].boundary))
     x = np.asarray(p.position) + rng.normal(0, 0.3, p.position.shape) * np.asarray(
         p.smoothing_length)[:, None]
-    x = jnp.asarray(np.where(per, np.mod(x, box), x))
+    x = np.where(per, np.mod(x, box), x)
+    if edges:
+        x[3] = np.nan
+        far = np.argsort(x[:, 0])[-12:]  # the last in x: in the top cells
+        x[far[:4], 0] = box[0]
+        x[far[4:8], 2] = box[2]
+        x[far[8:], 1] = np.nextafter(box[1], 0.0)
+    x = jnp.asarray(x, xla[0].dtype)
     a = jax.jit(xla[1].build)(x, p.smoothing_length, nbrs)
     b = jax.jit(nat[1].build)(x, p.smoothing_length, nbrs)
     assert np.array_equal(np.asarray(a.idx), np.asarray(b.idx))

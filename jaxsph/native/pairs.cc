@@ -452,17 +452,15 @@ alignas(16) const std::array<std::array<uint8_t, 16>, 16> kCompress = [] {
   return t;
 }();
 
-// Stores the indices ids[l] of the lanes l set in `bits`, other than `self`, at out in
-// lane order (one shuffle per 4 lanes; out has room for W past them) and returns how many.
+// Stores the indices ids[l] of the lanes l set in `bits` at out in lane order (one
+// shuffle per 4 lanes; out has room for W past them) and returns how many.
 template <int W>
-inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t self, int32_t* out) {
+inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t* out) {
   int64_t cnt = 0;
   for (int q = 0; q < W; q += 4, bits >>= 4) {
 #if defined(__AVX2__)
     const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(ids + q));
-    const unsigned same = static_cast<unsigned>(
-        _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(v, _mm_set1_epi32(self)))));
-    const unsigned keep = bits & 15u & ~same;
+    const unsigned keep = bits & 15u;
     const __m128i ctl =
         _mm_load_si128(reinterpret_cast<const __m128i*>(kCompress[keep].data()));
     _mm_storeu_si128(reinterpret_cast<__m128i*>(out + cnt), _mm_shuffle_epi8(v, ctl));
@@ -470,11 +468,28 @@ inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t self, int32
 #else
     for (int l = 0; l < 4; ++l) {
       out[cnt] = ids[q + l];
-      cnt += ((bits >> l) & 1u) & unsigned(ids[q + l] != self);
+      cnt += (bits >> l) & 1u;
     }
 #endif
   }
   return cnt;
+}
+
+// The lanes l of ids[0..W-1] equal to `self`, as bits.
+template <int W>
+inline unsigned same_lanes(const int32_t* ids, int32_t self) {
+  unsigned bits = 0;
+  for (int q = 0; q < W; q += 4) {
+#if defined(__AVX2__)
+    const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(ids + q));
+    bits |= static_cast<unsigned>(_mm_movemask_ps(
+                _mm_castsi128_ps(_mm_cmpeq_epi32(v, _mm_set1_epi32(self)))))
+            << q;
+#else
+    for (int l = 0; l < 4; ++l) bits |= unsigned(ids[q + l] == self) << (q + l);
+#endif
+  }
+  return bits;
 }
 
 // The h solve of jaxsph.physics.density for rows [lo, hi): per row, the listed pairs'
@@ -640,7 +655,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
         const V reach = support * (hb > ha ? hb : ha + V{});
         // outside both supports: all zero (a NaN distance is kept)
         const unsigned in = ~lane_bits(r2 > reach * reach * grow) & valid;
-        cnt += keep_lanes<W>(slots + s, in, -1, nb.data() + cnt);
+        cnt += keep_lanes<W>(slots + s, in, nb.data() + cnt);
       }
       for (; s < width; ++s) {
         const int64_t b = slots[s];
@@ -889,6 +904,15 @@ inline T min_image_jaxmd(T d, T L) {
   return v - T(0.5) * L;
 }
 
+// min_image_jaxmd lane by lane, out of line: the vector stays in registers in the caller's
+// loop (taking its lanes' addresses there spilled it to the stack at every vector).
+template <typename T>
+__attribute__((noinline)) typename Lanes<T>::type min_image_lanes(typename Lanes<T>::type d,
+                                                                  T L) {
+  for (int l = 0; l < Lanes<T>::count; ++l) d[l] = min_image_jaxmd(d[l], L);
+  return d;
+}
+
 // The 3^dim cell shifts of the jax.numpy build, in its order (meshgrid "ij": the last
 // axis fastest); a grid axis past the physical ones (a 1-D line's) stays at 0.
 inline int cell_shifts(int dim, int gdim, int shifts[27][3]) {
@@ -896,7 +920,7 @@ inline int cell_shifts(int dim, int gdim, int shifts[27][3]) {
   for (int k = 0; k < dim; ++k) ns *= 3;
   for (int s = 0; s < ns; ++s) {
     int rest = s;
-    for (int k = gdim - 1; k >= 0; --k) {
+    for (int k = std::min(gdim, 3) - 1; k >= 0; --k) {
       if (k < dim) {
         shifts[s][k] = rest % 3 - 1;
         rest /= 3;
@@ -952,6 +976,62 @@ void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t
   }
 }
 
+// The particles in cell order (each cell's slots in their order): positions, reaches and
+// indices, each cell's range of them (start[c] to start[c + 1]), its largest reach and
+// whether all its particles lie inside it (to the tolerance: false for a NaN position).
+template <typename T>
+struct CellSorted {
+  std::unique_ptr<T[]> x[3], reach;
+  std::unique_ptr<int32_t[]> id;
+  std::vector<int64_t> start;
+  std::vector<T> top;
+  std::vector<char> in;
+};
+
+// The cells [c_lo, c_hi) of `cs` (start already made), their particles marked visited.
+template <typename T>
+void sort_cells(const T* x, const T* reach, const int32_t* ids, int dim, int gdim,
+                const int64_t* cells, const double* origin, const double* size,
+                int64_t capacity, int64_t n, CellSorted<T>& cs, char* visited, int64_t c_lo,
+                int64_t c_hi) {
+  T org[3] = {T(0), T(0), T(0)}, side_c[3] = {T(0), T(0), T(0)}, tol[3] = {T(0), T(0), T(0)};
+  bool faces[3] = {false, false, false};  // axes whose cell faces can bound a distance
+  for (int k = 0; k < dim; ++k) {
+    org[k] = static_cast<T>(origin[k]);
+    side_c[k] = static_cast<T>(size[k]);
+    tol[k] = T(1e-4) * side_c[k];
+    faces[k] = cells[k] >= 3 && side_c[k] > T(0);
+  }
+  for (int64_t f = c_lo; f < c_hi; ++f) {
+    const int64_t coord[3] = {f % cells[0], (f / cells[0]) % (gdim > 1 ? cells[1] : 1),
+                              gdim > 2 ? f / (cells[0] * cells[1]) : 0};
+    T lo_face[3] = {T(0), T(0), T(0)};
+    for (int k = 0; k < dim; ++k) lo_face[k] = org[k] + T(coord[k]) * side_c[k];
+    int64_t m = cs.start[f];
+    T top = T(0);
+    bool in = true;
+    const int32_t* slot = ids + f * capacity;
+    for (int64_t j = 0; j < capacity; ++j) {
+      const int32_t b = slot[j];
+      if (b >= n) continue;
+      visited[b] = 1;
+      for (int k = 0; k < dim; ++k) {
+        const T v = x[int64_t(b) * dim + k];
+        cs.x[k][m] = v;
+        // false for NaN: a NaN position never lets its cell be skipped
+        in &= (!faces[k]) | ((v >= lo_face[k] - tol[k]) & (v <= lo_face[k] + side_c[k] + tol[k]));
+      }
+      const T r = reach[b];
+      top = (r > top || r != r) ? r : top;
+      cs.reach[m] = r;
+      cs.id[m] = b;
+      ++m;
+    }
+    cs.top[f] = top;
+    cs.in[f] = in;
+  }
+}
+
 // The list's small rows (jaxsph.neighbors._build): every particle's candidates are the
 // particles of the 3^dim cells around its own in jax-md's cell list, in the order the
 // jax.numpy build takes them (cell shifts with the last axis fastest, then the cell's
@@ -959,24 +1039,31 @@ void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t
 // Writes each row's count of listed pairs and its first K of them (n past the count).
 //
 // The work goes cell by cell: the particles of its 3^dim neighbouring cells (in shift
-// order) have their positions and reaches copied out once, one run padded to whole vectors
-// at its end, and every particle of the cell tests them a vector at a time, writing its
-// matches in that order without a branch (each lane's index is stored, and the count
-// moves past it where it matched). Threads take whole cells (a row is written by its
-// cell's thread only). Measured on the 32^3 box: 55 ms a build with a branch per match
-// found, which the CPU mispredicts (12 % of the candidates match); at 64^3 (25 particles a
-// cell) padding each cell's run instead of the whole took a fifth longer (0.47 against
-// 0.37 s a build in f64, the same process). A member skips the runs of the neighbouring
-// cells whose faces lie beyond its reach and the run's largest (about a quarter of the
-// candidates: corner and edge cells); whole vectors are still tested, so a skipped run's
-// lanes that share one with a tested run are tested, and fail. Measured on the box (the
-// same list): 32^3 43.7 -> 36.6 ms a build, 64^3 418 -> 339 ms in f64 and 362 -> 311 in
-// f32 (medians, the two in one process, 2 CPUs).
+// order) are copied out once from the cell-sorted copy (sort_cells), one run padded to
+// whole vectors at its end, and every particle of the cell tests them a vector at a time:
+// first the tests alone, each vector's matches kept as bits, then the indices of the
+// matches stored in that order without a branch (one shuffle per 4 lanes). Threads take
+// whole cells (a row is written by its cell's thread only). A member skips the runs of the
+// neighbouring cells whose faces lie beyond its reach and the run's largest (about a
+// quarter of the candidates: corner and edge cells); whole vectors are still tested, so a
+// skipped run's lanes that share one with a tested run are tested, and fail.
+//
+// Measured (medians, 2 CPUs, the list the same entry for entry): a branch per match found
+// took 55 ms a build at 32^3 (mispredicted: 12 % of the candidates match); padding each
+// run instead of the whole, a fifth longer at 64^3; the skip, 418 -> 339 ms a build at
+// 64^3 in f64. Then, with each neighbouring cell's image taken from its shift where every
+// particle lies in its cell (the fast path below), the tests apart from the stores (in one
+// loop, about 30 cycles a vector of 8, perf placing them on the shuffles' table loads;
+// the cause was not found), the periodic offsets loaded only on the axes where a run
+// wraps, and the candidates copied from the cell-sorted copy (each particle's fields
+// gathered once a build, where they were gathered once for each of 27 cells): 64^3 288 ->
+// 190 ms in f64, 272 -> 141 in f32; 32^3 30.4 -> 19.7 and 26.5 -> 12.8 (the two in one
+// process).
 template <typename T, int DIM>
-void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, int,
+void list_cells(const CellSorted<T>& cs, const T* x, const T* reach, const T* box, int,
                 int gdim, const int64_t* cells, const double* origin, const double* size,
                 int64_t capacity, int periodic, int64_t n, int64_t K, int32_t* counts,
-                int32_t* idx, char* visited, int64_t c_lo, int64_t c_hi) {
+                int32_t* idx, int64_t c_lo, int64_t c_hi) {
   using V = typename Lanes<T>::type;
   constexpr int W = Lanes<T>::count;
   constexpr int dim = DIM;
@@ -986,9 +1073,13 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
   const int64_t room = ns * ((capacity + W - 1) / W * W);
   std::vector<T> bx[3];
   for (auto& v : bx) v.assign(room, T(0));
+  std::vector<T> bo[3];  // each candidate's image offset on the periodic axes (the fast path)
+  for (auto& v : bo) v.assign(room, T(0));
   std::vector<T> br(room, T(0));
   std::vector<int32_t> bi(room, static_cast<int32_t>(n));
   std::vector<int32_t> found(room + W);
+  std::vector<int32_t> tested_j(room / W + 1);
+  std::vector<uint32_t> tested_bits(room / W + 1);
   std::vector<int64_t> members;
   members.reserve(capacity);
   // Each neighbouring cell's run of candidates: where it starts and ends, its largest
@@ -1007,68 +1098,77 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
   }
   T half[3] = {T(0), T(0), T(0)};  // L/2 on the periodic axes, 0 on the others
   T side[3] = {T(0), T(0), T(0)};  // the box, copied (see `out` below)
+  bool per[3] = {false, false, false};
+  // The fast path (see below) needs 3 or more cells on every axis (no cell comes twice
+  // among the 3^dim) and 4 or more on the periodic ones.
+  bool fast_grid = true;
   for (int k = 0; k < dim; ++k) {
-    half[k] = ((periodic >> k) & 1) ? T(0.5) * box[k] : T(0);
+    per[k] = (periodic >> k) & 1;
+    half[k] = per[k] ? T(0.5) * box[k] : T(0);
     side[k] = box[k];
+    fast_grid &= cells[k] >= (per[k] ? 4 : 3) && side_c[k] > T(0);
   }
   for (int64_t f = c_lo; f < c_hi; ++f) {
     members.clear();
-    const int32_t* own = ids + f * capacity;
-    for (int64_t j = 0; j < capacity; ++j)
-      if (own[j] < n) {
-        members.push_back(own[j]);
-        visited[own[j]] = 1;
-      }
+    for (int64_t i = cs.start[f]; i < cs.start[f + 1]; ++i) members.push_back(cs.id[i]);
     if (members.empty()) continue;
     int64_t coord[3] = {f % cells[0], (f / cells[0]) % (gdim > 1 ? cells[1] : 1),
                         gdim > 2 ? f / (cells[0] * cells[1]) : 0};
     int64_t m = 0;
     for (int s = 0; s < ns; ++s) {
       int64_t flat = 0;
-      T lo_face[3] = {T(0), T(0), T(0)};
+      T off[3] = {T(0), T(0), T(0)};  // the image of this cell nearest the member's
       for (int k = 0; k < gdim; ++k) {
-        int64_t c = (coord[k] + shifts[s][k]) % cells[k];
+        const int64_t raw = coord[k] + shifts[s][k];
+        int64_t c = raw % cells[k];
         if (c < 0) c += cells[k];
         flat += c * mult[k];
-        if (k < dim) lo_face[k] = org[k] + T(c) * side_c[k];
+        if (k < dim && per[k]) off[k] = raw < 0 ? side[k] : (raw >= cells[k] ? -side[k] : T(0));
       }
       run_lo[s] = m;
-      T top = T(0);
-      bool in = true;
-      const int32_t* slot = ids + flat * capacity;
-      for (int64_t j = 0; j < capacity; ++j) {
-        const int32_t b = slot[j];
-        if (b >= n) continue;
-        for (int k = 0; k < dim; ++k) {
-          const T v = x[int64_t(b) * dim + k];
-          bx[k][m] = v;
-          // false for NaN: a NaN position never lets its run be skipped
-          in &= !faces[k] || (v >= lo_face[k] - tol[k] && v <= lo_face[k] + side_c[k] + tol[k]);
+      const int64_t lo = cs.start[flat], count = cs.start[flat + 1] - lo;
+      for (int k = 0; k < dim; ++k) {
+        T* const to = bx[k].data() + m;
+        T* const oo = bo[k].data() + m;
+        const T* const from = cs.x[k].get() + lo;
+        for (int64_t i = 0; i < count; ++i) {
+          to[i] = from[i];
+          oo[i] = off[k];
         }
-        const T r = reach[b];
-        top = (r > top || r != r) ? r : top;
-        br[m] = r;
-        bi[m] = b;
-        ++m;
       }
+      std::memcpy(br.data() + m, cs.reach.get() + lo, sizeof(T) * count);
+      std::memcpy(bi.data() + m, cs.id.get() + lo, sizeof(int32_t) * count);
+      m += count;
       run_hi[s] = m;
-      run_reach[s] = top;
-      run_in[s] = in;
+      run_reach[s] = cs.top[flat];
+      run_in[s] = cs.in[flat];
     }
+    bool cell_fast = fast_grid;
+    for (int s = 0; s < ns; ++s) cell_fast &= run_in[s];
+    bool wraps[3] = {false, false, false};  // axes on which a run takes another image
+    for (int s = 0; s < ns; ++s)
+      for (int k = 0; k < dim; ++k)
+        wraps[k] |= per[k] && (coord[k] + shifts[s][k] < 0 || coord[k] + shifts[s][k] >= cells[k]);
+    const int64_t own_at = run_lo[(ns - 1) / 2];  // the first member's place: shift 0
     for (; m % W; ++m) {  // padded once, at the end: NaN positions are never within reach
-      for (int k = 0; k < dim; ++k) bx[k][m] = std::numeric_limits<T>::quiet_NaN();
+      for (int k = 0; k < dim; ++k) {
+        bx[k][m] = std::numeric_limits<T>::quiet_NaN();
+        bo[k][m] = T(0);
+      }
       br[m] = T(0);
       bi[m] = static_cast<int32_t>(n);
     }
     // locals, not members: keep_lanes's stores may alias anything, so values read
     // through memory would be read again after each of them
     const T* const bxk[3] = {bx[0].data(), bx[1].data(), bx[2].data()};
+    const T* const bok[3] = {bo[0].data(), bo[1].data(), bo[2].data()};
     const T* const brd = br.data();
     const int32_t* const bid = bi.data();
     int32_t* const out = found.data();
     T own_lo[3] = {T(0), T(0), T(0)};
     for (int k = 0; k < dim; ++k) own_lo[k] = org[k] + T(coord[k]) * side_c[k];
-    for (const int64_t a : members) {
+    for (size_t i = 0; i < members.size(); ++i) {
+      const int64_t a = members[i];
       const T ra = reach[a];
       T xa[3] = {T(0), T(0), T(0)};
       for (int k = 0; k < dim; ++k) xa[k] = x[a * dim + k];
@@ -1090,44 +1190,81 @@ void list_cells(const T* x, const T* reach, const int32_t* ids, const T* box, in
         const T lim = run_reach[s] > ra ? run_reach[s] : ra;
         skip[s] = run_in[s] && d2 > lim * lim * T(1.0001);  // false for a NaN reach
       }
+      // The fast path, where the grid allows it and every candidate of a's cell (a among
+      // them) lies in its cell, to the tolerance: on a periodic axis, a candidate's image
+      // nearest a is the one its cell's shift gives (bo: 0 or -+L). For a pair within reach
+      // (|d| < reach <= a cell, at most a quarter of the box) that is jax-md's choice, so
+      // its mod(d + L/2, L) - L/2 is (d + L/2 + bo) - L/2, in the same arithmetic; where
+      // the shift's image is not the nearest, it lies at least L/2 away, beyond reach, and
+      // the pair fails either way. (A coordinate at the box's far side, L, is listed in
+      // cell 0 but lies outside it: its cell takes the other path.) And a's own lane is
+      // found by its place (own_at + i: the shift-0 run copies its cell's members in
+      // order). Elsewhere, every lane's displacement as jax-md's and a's lanes by index.
+      const int64_t self_at = own_at + static_cast<int64_t>(i);
       int64_t cnt = 0;
-      int64_t next = 0;  // the first candidate not yet tested
-      for (int s = 0; s < ns; ++s) {
-        if (skip[s] || run_hi[s] <= next) continue;
-        // whole vectors from the one holding the run's start: the lanes of a skipped run
-        // that share them are tested too, and fail
-        int64_t j = std::max(next, run_lo[s] / W * W);
-        for (; j < run_hi[s]; j += W) {
-          V d[3];
+      int64_t nt = 0;
+      auto scan = [&](auto fast_tag) {
+        constexpr bool Fast = decltype(fast_tag)::value;
+        int64_t next = 0;  // the first candidate not yet tested
+        for (int s = 0; s < ns; ++s) {
+          if (skip[s] || run_hi[s] <= next) continue;
+          // whole vectors from the one holding the run's start: the lanes of a skipped run
+          // that share them are tested too, and fail
+          int64_t j = std::max(next, run_lo[s] / W * W);
+          for (; j < run_hi[s]; j += W) {
+            V d[3];
 #pragma GCC unroll 3
-          for (int k = 0; k < dim; ++k) {
-            V xb;
-            std::memcpy(&xb, bxk[k] + j, sizeof(V));
-            d[k] = xa[k] - xb;
-            if ((periodic >> k) & 1) {
-              // jax-md's mod(d + L/2, L) - L/2 without fmod: for t = d + L/2 in [-L, 2L),
-              // fmod(t, L) is t - L (exact) at or past L and t itself below it, and jnp.mod
-              // adds L to a negative remainder; elsewhere lane by lane, as jax-md does.
+            for (int k = 0; k < dim; ++k) {
+              V xb;
+              std::memcpy(&xb, bxk[k] + j, sizeof(V));
+              d[k] = xa[k] - xb;
+              if (!per[k]) continue;
               const V t = d[k] + half[k];
-              if (any_lane((t < -side[k]) | (t >= T(2) * side[k]))) {
-                for (int l = 0; l < W; ++l) d[k][l] = min_image_jaxmd(d[k][l], side[k]);
+              if constexpr (Fast) {
+                if (wraps[k]) {  // (the same cells' runs: the branch goes one way)
+                  V o;
+                  std::memcpy(&o, bok[k] + j, sizeof(V));
+                  d[k] = (t + o) - half[k];
+                } else {
+                  d[k] = t - half[k];
+                }
+              } else if (any_lane((t < -side[k]) | (t >= T(2) * side[k]))) {
+                d[k] = min_image_lanes<T>(d[k], side[k]);
               } else {
+                // jax-md's mod(d + L/2, L) - L/2 without fmod: for t = d + L/2 in [-L, 2L),
+                // fmod(t, L) is t - L (exact) at or past L and t itself below it, and
+                // jnp.mod adds L to a negative remainder; elsewhere lane by lane, as
+                // jax-md does.
                 d[k] = (t >= side[k] ? t - side[k] : (t < T(0) ? t + side[k] : t)) - half[k];
               }
             }
+            V r2 = d[0] * d[0];
+            if constexpr (DIM > 1) r2 += d[1] * d[1];
+            if constexpr (DIM > 2) r2 += d[2] * d[2];
+            V rb;
+            std::memcpy(&rb, brd + j, sizeof(V));
+            const V lim = rb > ra ? rb : rb * T(0) + ra;
+            unsigned bits = lane_bits(r2 < lim * lim);
+            if constexpr (Fast) {
+              const uint64_t at = static_cast<uint64_t>(self_at - j);
+              if (at < W) bits &= ~(1u << at);
+            } else {
+              bits &= ~same_lanes<W>(bid + j, static_cast<int32_t>(a));
+            }
+            tested_j[nt] = static_cast<int32_t>(j);
+            tested_bits[nt] = bits;
+            nt += bits != 0;
           }
-          V r2 = d[0] * d[0];
-          if constexpr (DIM > 1) r2 += d[1] * d[1];
-          if constexpr (DIM > 2) r2 += d[2] * d[2];
-          V rb;
-          std::memcpy(&rb, brd + j, sizeof(V));
-          const V lim = rb > ra ? rb : rb * T(0) + ra;
-          cnt += keep_lanes<W>(bid + j, lane_bits(r2 < lim * lim), static_cast<int32_t>(a),
-                               out + cnt);
+          next = j;
         }
-        next = j;
-      }
-      std::memcpy(idx + a * K, out, sizeof(int32_t) * std::min(cnt, K));
+        for (int64_t q = 0; q < nt; ++q)
+          cnt += keep_lanes<W>(bid + tested_j[q], tested_bits[q], out + cnt);
+      };
+      if (cell_fast) scan(std::true_type{});
+      else scan(std::false_type{});
+      int32_t* const row = idx + a * K;
+      std::memcpy(row, out, sizeof(int32_t) * std::min(cnt, K));
+      std::fill(row + std::min(cnt, K), row + K, static_cast<int32_t>(n));
       counts[a] = static_cast<int32_t>(cnt);
     }
   }
@@ -1152,16 +1289,35 @@ ffi::Error ListRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> rea
   const double origin[3] = {origin0, origin1, origin2}, size[3] = {size0, size1, size2};
   int32_t* cnt = counts->typed_data();
   int32_t* out = idx->typed_data();
-  std::fill(cnt, cnt + n, 0);
-  std::fill(out, out + n * K, static_cast<int32_t>(n));
+  // every row is written whole below: by its cell's thread or, left out of a full cell, by
+  // list_rows
   const int64_t ncells = cells0 * (gdim > 1 ? cells1 : 1) * (gdim > 2 ? cells2 : 1);
   std::vector<char> visited(n, 0);
+  CellSorted<T> cs;
+  cs.start.assign(ncells + 1, 0);
+  const int32_t* slots = ids.typed_data();
+  for (int64_t f = 0; f < ncells; ++f) {
+    int64_t c = 0;
+    for (int64_t j = 0; j < capacity; ++j) c += slots[f * capacity + j] < n;
+    cs.start[f + 1] = cs.start[f] + c;
+  }
+  const int64_t sorted = cs.start[ncells];
+  for (int k = 0; k < dim; ++k) cs.x[k].reset(new T[std::max<int64_t>(sorted, 1)]);
+  cs.reach.reset(new T[std::max<int64_t>(sorted, 1)]);
+  cs.id.reset(new int32_t[std::max<int64_t>(sorted, 1)]);
+  cs.top.assign(ncells, T(0));
+  cs.in.assign(ncells, 0);
+  parallel_rows(&pool, ncells, [&](int64_t lo, int64_t hi) {
+    sort_cells<T>(x.typed_data(), reach.typed_data(), slots, static_cast<int>(dim),
+                  static_cast<int>(gdim), cells, origin, size, capacity, n, cs,
+                  visited.data(), lo, hi);
+  });
   auto run = [&](auto dtag) {
     constexpr int D = decltype(dtag)::value;
     parallel_rows(&pool, ncells, [&](int64_t lo, int64_t hi) {
-      list_cells<T, D>(x.typed_data(), reach.typed_data(), ids.typed_data(), box.typed_data(),
-                       D, static_cast<int>(gdim), cells, origin, size, capacity,
-                       static_cast<int>(periodic), n, K, cnt, out, visited.data(), lo, hi);
+      list_cells<T, D>(cs, x.typed_data(), reach.typed_data(), box.typed_data(), D,
+                       static_cast<int>(gdim), cells, origin, size, capacity,
+                       static_cast<int>(periodic), n, K, cnt, out, lo, hi);
     });
   };
   if (dim == 1) run(std::integral_constant<int, 1>{});
