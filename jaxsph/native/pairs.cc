@@ -272,13 +272,6 @@ inline unsigned lane_bits(M m) {
   return bits;
 }
 
-// The vector of field f of the records rb[0..W-1], built in registers.
-template <typename T, size_t... I>
-inline typename Lanes<T>::type gather_field(const T* const* rb, int f,
-                                            std::index_sequence<I...>) {
-  return typename Lanes<T>::type{rb[I][f]...};
-}
-
 // Four consecutive fields f..f+3 of the records rb[0..W-1] as four vectors, out[j][l] =
 // rb[l][f + j]: one load of the four a record, then a transpose in registers (with AVX2),
 // against four loads and the inserts to build each vector lane by lane.
@@ -593,14 +586,25 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
 // Per-particle record of the force pass: what a row reads of each neighbour, together, in
 // groups of four fields (gather4). The first group holds what the test against the
 // supports reads (the position and h), the others the rest.
+// A particle's record for the force pass: three groups of four fields (gather4 reads a
+// group with one load a record). The kernel's factor G = sigma / h^(D+2) is not stored: the
+// pass multiplies it out of 1/h as fill_records did: a fourth group, read lane by lane,
+// cost more (64^3 force pass 67.3 -> 65.3 ms in f32, 89.7 -> 88.1 in f64 without it,
+// medians of 9 in one process, the results bit for bit the same).
 template <int D>
 struct Rec {
   static constexpr int X = 0, H = D, V = 4, IH = 4 + D, PA = 5 + D, C = 6 + D, RHO = 7 + D,
-                       M = 8 + D, G = 9 + D;
-  static constexpr int SIZE = (G + 1 + 3) / 4 * 4;
-  // the groups gather4 reads; G alone in a last group is read by itself
-  static constexpr int GROUPS = G % 4 == 0 ? G / 4 : SIZE / 4;
+                       M = 8 + D;
+  static constexpr int SIZE = 12, GROUPS = 3;
 };
+
+// sigma / h^(D+2) from 1/h, in the order of ipow (bit for bit the same in a vector).
+template <int D, typename T, typename S>
+inline T kernel_factor(T ih, S sigma) {
+  T out = ih;
+  for (int i = 1; i < D + 2; ++i) out *= ih;
+  return sigma * out;
+}
 
 // The grad-h force pass of jaxsph.physics.forces for rows [lo, hi). Per row, phase 1 finds
 // the listed neighbours inside either support and stores only their indices; phase 2
@@ -615,9 +619,9 @@ struct Rec {
 // phase 2 pair by pair took 57 ms, one branch-free loop over every slot 65 ms and that
 // loop vectorised with AVX2 gathers 72 ms.
 template <int KID, int D, typename T>
-void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T support,
-                bool viscosity, T alpha, T beta, T* accel, T* dedt, T* mu_max, int64_t lo,
-                int64_t hi) {
+void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T sigma,
+                T support, bool viscosity, T alpha, T beta, T* accel, T* dedt, T* mu_max,
+                int64_t lo, int64_t hi) {
   using R = Rec<D>;
   using V = typename Lanes<T>::type;
   constexpr int W = Lanes<T>::count;
@@ -629,7 +633,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
   for (int64_t a = lo; a < hi; ++a) {
     const T* ra = rec + a * R::SIZE;
     const T ha = ra[R::H], iha = ra[R::IH], pa_a = ra[R::PA], c_a = ra[R::C],
-            rho_a = ra[R::RHO], g_a = ra[R::G];
+            rho_a = ra[R::RHO], g_a = kernel_factor<D>(iha, sigma);
     L.prefetch(a + 2);
     const int64_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad + W;
     if (static_cast<int64_t>(nb.size()) < most) nb.resize(most);
@@ -686,17 +690,15 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
     for (int64_t p = 0; p < cnt; p += W) {
       const T* rbs[W];
       for (int l = 0; l < W; ++l) rbs[l] = rec + int64_t(nb[p + l]) * R::SIZE;
-      V F[4 * R::GROUPS + 1];
+      V F[4 * R::GROUPS];
       for (int g = 0; g < R::GROUPS; ++g) gather4<T>(rbs, 4 * g, F + 4 * g);
-      if constexpr (R::G >= 4 * R::GROUPS)
-        F[R::G] = gather_field<T>(rbs, R::G, std::make_index_sequence<W>{});
       V d[3] = {zero, zero, zero}, vb[3] = {zero, zero, zero};
       for (int k = 0; k < D; ++k) {
         d[k] = xa[k] - F[R::X + k];
         vb[k] = F[R::V + k];
       }
       const V hb = F[R::H], ihb = F[R::IH];
-      const V gb = F[R::G], pab = F[R::PA];
+      const V gb = kernel_factor<D>(ihb, sigma), pab = F[R::PA];
       const V cb = F[R::C], rhob = F[R::RHO];
       V mb = F[R::M];
       if (p + W > real) {  // the padding's lanes carry no mass
@@ -768,7 +770,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
 
 template <int KID, int D, typename T>
 void fill_records(const T* x, const T* v, const T* m, const T* h, const T* rho, const T* pa,
-                  const T* c, T sigma, T* rec, int64_t lo, int64_t hi) {
+                  const T* c, T* rec, int64_t lo, int64_t hi) {
   using R = Rec<D>;
   for (int64_t a = lo; a < hi; ++a) {
     T* out = rec + a * R::SIZE;
@@ -783,9 +785,8 @@ void fill_records(const T* x, const T* v, const T* m, const T* h, const T* rho, 
     out[R::C] = c[a];
     out[R::RHO] = rho[a];
     out[R::M] = m[a];
-    out[R::G] = sigma * ipow<T, D + 2>(ih);  // (1/r) dW/dr = G f'(q)/q
     for (int k = D + 1; k < 4; ++k) out[k] = T(0);
-    for (int k = R::G + 1; k < R::SIZE; ++k) out[k] = T(0);
+    for (int k = R::M + 1; k < R::SIZE; ++k) out[k] = T(0);
   }
 }
 
@@ -882,11 +883,11 @@ ffi::Error Forces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
     std::fill(rec + n * Rec<D>::SIZE, rec + (n + 1) * Rec<D>::SIZE, T(0));
     parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
       fill_records<KID, D, T>(x.typed_data(), v.typed_data(), m.typed_data(), h.typed_data(),
-                              rho.typed_data(), pa.typed_data(), c.typed_data(), T(sigma),
-                              rec, lo, hi);
+                              rho.typed_data(), pa.typed_data(), c.typed_data(), rec, lo,
+                              hi);
     });
     parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
-      force_rows<KID, D, T>(L, geo, rec, T(support), viscosity != 0, a_v, b_v,
+      force_rows<KID, D, T>(L, geo, rec, T(sigma), T(support), viscosity != 0, a_v, b_v,
                             accel->typed_data(), dedt->typed_data(), mu_max->typed_data(),
                             lo, hi);
     });
