@@ -468,6 +468,43 @@ inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t* out) {
   return cnt;
 }
 
+// min(ids[l], n) into at[l] for the W slots ids[0..W-1], and the lanes below n as bits
+// (one compare for them all with AVX2, where lane by lane it took four instructions each).
+template <int W>
+inline unsigned clamp_slots(const int32_t* ids, int32_t n, int32_t* at) {
+#if defined(__AVX2__)
+  if constexpr (W == 8) {
+    const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(ids));
+    const __m256i top = _mm256_set1_epi32(n);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(at), _mm256_min_epi32(v, top));
+    return static_cast<unsigned>(
+        _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(top, v))));
+  } else if constexpr (W == 4) {
+    const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(ids));
+    const __m128i top = _mm_set1_epi32(n);
+    _mm_store_si128(reinterpret_cast<__m128i*>(at), _mm_min_epi32(v, top));
+    return static_cast<unsigned>(_mm_movemask_ps(_mm_castsi128_ps(_mm_cmpgt_epi32(top, v))));
+  }
+#endif
+  unsigned bits = 0;
+  for (int l = 0; l < W; ++l) {
+    at[l] = std::min(ids[l], n);
+    bits |= unsigned(ids[l] < n) << l;
+  }
+  return bits;
+}
+
+// The lanes set in `bits` (lane l: bit l) as a comparison's mask of T's width.
+template <typename T>
+inline auto lanes_of(unsigned bits) {
+  using V = typename Lanes<T>::type;
+  using I = std::conditional_t<sizeof(T) == 8, int64_t, int32_t>;
+  typedef I VI __attribute__((vector_size(sizeof(V))));
+  VI bit;
+  for (int l = 0; l < Lanes<T>::count; ++l) bit[l] = I(1) << l;
+  return (bit & I(bits)) != 0;
+}
+
 // The lanes l of ids[0..W-1] equal to `self`, as bits.
 template <int W>
 inline unsigned same_lanes(const int32_t* ids, int32_t self) {
@@ -511,6 +548,8 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
     }
     const T* xa = x + a * D;
     int64_t at = 0;
+    const int32_t n32 = static_cast<int32_t>(L.n);
+    const V zero = {};
     L.segments(a, [&](const int32_t* slots, int64_t cnt) {
       T* __restrict ro = rs.data() + at;
       T* __restrict mo = ms.data() + at;
@@ -519,16 +558,12 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
       int64_t s = 0;
       for (; s + W <= cnt; s += W) {  // W pairs at a time, from the records xm
         const T* rbs[W];
-        bool valid[W];
-        for (int l = 0; l < W; ++l) {
-          valid[l] = slots[s + l] < L.n;
-          rbs[l] = xm + (valid[l] ? slots[s + l] : a) * 4;
-        }
+        alignas(32) int32_t at[W];
+        const unsigned valid = clamp_slots<W>(slots + s, n32, at);
+        for (int l = 0; l < W; ++l) rbs[l] = xm + int64_t(at[l] < n32 ? at[l] : a) * 4;
         V f[4];
         gather4<T>(rbs, 0, f);
-        V mv = f[3];
-        for (int l = 0; l < W; ++l)
-          if (!valid[l]) mv[l] = T(0);
+        const V mv = lanes_of<T>(valid) ? f[3] : zero;
         V r2 = {};
         for (int k = 0; k < D; ++k) {
           const V v = wrap_lanes(geo, k, xa[k] - f[k]);
@@ -642,12 +677,9 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
       int64_t s = 0;
       for (; s + W <= width; s += W) {  // W slots at a time, their records' first groups
         const T* rbs[W];
-        unsigned valid = 0;
-        for (int l = 0; l < W; ++l) {  // a padded slot (n) reads the blank record n
-          const int32_t b = std::min(slots[s + l], n32);
-          valid |= unsigned(b < n32) << l;
-          rbs[l] = rec + int64_t(b) * R::SIZE;
-        }
+        alignas(32) int32_t at[W];  // a padded slot (n) reads the blank record n
+        const unsigned valid = clamp_slots<W>(slots + s, n32, at);
+        for (int l = 0; l < W; ++l) rbs[l] = rec + int64_t(at[l]) * R::SIZE;
         V f0[4];
         gather4<T>(rbs, 0, f0);
         V r2 = {};
