@@ -1229,8 +1229,8 @@ void list_cells(const CellSorted<T>& cs, const T* x, const T* reach, const T* bo
       // (|d| < reach <= a cell, at most a quarter of the box) that is jax-md's choice, so
       // its mod(d + L/2, L) - L/2 is (d + L/2 + bo) - L/2, in the same arithmetic; where
       // the shift's image is not the nearest, it lies at least L/2 away, beyond reach, and
-      // the pair fails either way. (A coordinate at the box's far side, L, is listed in
-      // cell 0 but lies outside it: its cell takes the other path.) And a's own lane is
+      // the pair fails either way. (A coordinate at the box's far side, L, lies outside
+      // the cell it is listed in: its neighbourhood takes the other path.) And a's own lane is
       // found by its place (own_at + i: the shift-0 run copies its cell's members in
       // order). Elsewhere, every lane's displacement as jax-md's and a's lanes by index.
       const int64_t self_at = own_at + static_cast<int64_t>(i);
