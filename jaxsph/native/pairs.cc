@@ -505,6 +505,17 @@ inline auto lanes_of(unsigned bits) {
   return (bit & I(bits)) != 0;
 }
 
+// The lanes l where a < ids[l], of ids[0..W-1], as a comparison's mask of T's width.
+template <typename T>
+inline auto lower_lanes(const int32_t* ids, int32_t a) {
+  using V = typename Lanes<T>::type;
+  using I = std::conditional_t<sizeof(T) == 8, int64_t, int32_t>;
+  typedef I VI __attribute__((vector_size(sizeof(V))));
+  VI b;
+  for (int l = 0; l < Lanes<T>::count; ++l) b[l] = ids[l];
+  return I(a) < b;
+}
+
 // The lanes l of ids[0..W-1] equal to `self`, as bits.
 template <int W>
 inline unsigned same_lanes(const int32_t* ids, int32_t self) {
@@ -742,12 +753,19 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
         if (!geo.periodic[k]) continue;
         wrap |= any_lane((d[k] < T(0) ? -d[k] : d[k]) >= T(0.5) * geo.box[k]);
       }
-      if (wrap) {  // a pair across a periodic side: the wrapped displacement, lane by lane
-        for (int l = 0; l < W; ++l) {
-          const int64_t b = nb[p + l];
-          T dl[D];
-          geo.displacement(ra + R::X, rec + b * R::SIZE + R::X, a < b, dl);
-          for (int k = 0; k < D; ++k) d[k][l] = dl[k];
+      if (wrap) {
+        // A pair across a periodic side: Geometry::displacement's arithmetic on every lane
+        // (the lower index's position less the higher's, wrapped, then turned for a), so
+        // that d(a, b) = -d(b, a) exactly. (Lane by lane, with 8 lanes in f32, it took a
+        // tenth of the pass at 32^3.)
+        const auto lower = lower_lanes<T>(nb.data() + p, static_cast<int32_t>(a));
+        for (int k = 0; k < D; ++k) {
+          V v = lower ? xa[k] - F[R::X + k] : F[R::X + k] - xa[k];
+          if (geo.periodic[k]) {
+            const V w = v - geo.box[k] * floor_lanes<T>(v * geo.inv_box[k] + T(0.5));
+            v = (v < T(0) ? -v : v) >= T(0.5) * geo.box[k] ? w : v;
+          }
+          d[k] = lower ? v : -v;
         }
       }
       V r2 = d[0] * d[0];
