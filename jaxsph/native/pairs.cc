@@ -630,13 +630,12 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
 }
 
 // Per-particle record of the force pass: what a row reads of each neighbour, together, in
-// groups of four fields (gather4). The first group holds what the test against the
-// supports reads (the position and h), the others the rest.
-// A particle's record for the force pass: three groups of four fields (gather4 reads a
-// group with one load a record). The kernel's factor G = sigma / h^(D+2) is not stored: the
-// pass multiplies it out of 1/h as fill_records did: a fourth group, read lane by lane,
-// cost more (64^3 force pass 67.3 -> 65.3 ms in f32, 89.7 -> 88.1 in f64 without it,
-// medians of 9 in one process, the results bit for bit the same).
+// three groups of four fields (gather4 reads a group with one load a record). The first
+// group holds what the test against the supports reads (the position and h), the others
+// the rest. The kernel's factor G = sigma / h^(D+2) is not stored: the pass multiplies it
+// out of 1/h as fill_records did; as a fourth group, read lane by lane, it cost more (64^3
+// force pass 67.3 -> 65.3 ms in f32, 89.7 -> 88.1 in f64 without it, medians of 9 in one
+// process, the results bit for bit the same).
 template <int D>
 struct Rec {
   static constexpr int X = 0, H = D, V = 4, IH = 4 + D, PA = 5 + D, C = 6 + D, RHO = 7 + D,
@@ -1109,7 +1108,9 @@ void sort_cells(const T* x, const T* reach, const int32_t* ids, int dim, int gdi
 // wraps, and the candidates copied from the cell-sorted copy (each particle's fields
 // gathered once a build, where they were gathered once for each of 27 cells): 64^3 288 ->
 // 190 ms in f64, 272 -> 141 in f32; 32^3 30.4 -> 19.7 and 26.5 -> 12.8 (the two in one
-// process).
+// process). Tried and dropped: the vectors to test found from bits (a word of them a run,
+// or-ed over the runs not skipped) in place of the runs' loop, 232 against 212 ms at 64^3
+// in f32.
 template <typename T, int DIM>
 void list_cells(const CellSorted<T>& cs, const T* x, const T* reach, const T* box, int,
                 int gdim, const int64_t* cells, const double* origin, const double* size,
@@ -1248,9 +1249,9 @@ void list_cells(const CellSorted<T>& cs, const T* x, const T* reach, const T* bo
       // its mod(d + L/2, L) - L/2 is (d + L/2 + bo) - L/2, in the same arithmetic; where
       // the shift's image is not the nearest, it lies at least L/2 away, beyond reach, and
       // the pair fails either way. (A coordinate at the box's far side, L, lies outside
-      // the cell it is listed in: its neighbourhood takes the other path.) And a's own lane is
-      // found by its place (own_at + i: the shift-0 run copies its cell's members in
-      // order). Elsewhere, every lane's displacement as jax-md's and a's lanes by index.
+      // the cell it is listed in: its neighbourhood takes the other path.) And a's own
+      // lane is found by its place (own_at + i: the shift-0 run copies its cell's members
+      // in order). Elsewhere, every lane's displacement as jax-md's and a's lanes by index.
       const int64_t self_at = own_at + static_cast<int64_t>(i);
       int64_t cnt = 0;
       int64_t nt = 0;
