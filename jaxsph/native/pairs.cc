@@ -1026,6 +1026,29 @@ void list_rows(const T* x, const T* reach, const int32_t* cell_id, const int32_t
   }
 }
 
+// The grid's cells as the list build's tests use them: each axis's origin, cell side and
+// tolerance (1e-4 of a side) of a particle's place in its cell, and whether the cell faces
+// can bound a distance there (3 or more cells).
+template <typename T>
+struct CellFaces {
+  T org[3] = {T(0), T(0), T(0)}, side_c[3] = {T(0), T(0), T(0)}, tol[3] = {T(0), T(0), T(0)};
+  bool faces[3] = {false, false, false};
+  CellFaces(int dim, const int64_t* cells, const double* origin, const double* size) {
+    for (int k = 0; k < dim; ++k) {
+      org[k] = static_cast<T>(origin[k]);
+      side_c[k] = static_cast<T>(size[k]);
+      tol[k] = T(1e-4) * side_c[k];
+      faces[k] = cells[k] >= 3 && side_c[k] > T(0);
+    }
+  }
+};
+
+// Cell f's coordinates on the grid (the first axis fastest, as jax-md numbers them).
+inline std::array<int64_t, 3> cell_coord(int64_t f, const int64_t* cells, int gdim) {
+  return {f % cells[0], (f / cells[0]) % (gdim > 1 ? cells[1] : 1),
+          gdim > 2 ? f / (cells[0] * cells[1]) : 0};
+}
+
 // The particles in cell order (each cell's slots in their order): positions, reaches and
 // indices, each cell's range of them (start[c] to start[c + 1]), its largest reach and
 // whether all its particles lie inside it (to the tolerance: false for a NaN position).
@@ -1044,17 +1067,9 @@ void sort_cells(const T* x, const T* reach, const int32_t* ids, int dim, int gdi
                 const int64_t* cells, const double* origin, const double* size,
                 int64_t capacity, int64_t n, CellSorted<T>& cs, char* visited, int64_t c_lo,
                 int64_t c_hi) {
-  T org[3] = {T(0), T(0), T(0)}, side_c[3] = {T(0), T(0), T(0)}, tol[3] = {T(0), T(0), T(0)};
-  bool faces[3] = {false, false, false};  // axes whose cell faces can bound a distance
-  for (int k = 0; k < dim; ++k) {
-    org[k] = static_cast<T>(origin[k]);
-    side_c[k] = static_cast<T>(size[k]);
-    tol[k] = T(1e-4) * side_c[k];
-    faces[k] = cells[k] >= 3 && side_c[k] > T(0);
-  }
+  const auto& [org, side_c, tol, faces] = CellFaces<T>(dim, cells, origin, size);
   for (int64_t f = c_lo; f < c_hi; ++f) {
-    const int64_t coord[3] = {f % cells[0], (f / cells[0]) % (gdim > 1 ? cells[1] : 1),
-                              gdim > 2 ? f / (cells[0] * cells[1]) : 0};
+    const auto coord = cell_coord(f, cells, gdim);
     T lo_face[3] = {T(0), T(0), T(0)};
     for (int k = 0; k < dim; ++k) lo_face[k] = org[k] + T(coord[k]) * side_c[k];
     int64_t m = cs.start[f];
@@ -1140,14 +1155,7 @@ void list_cells(const CellSorted<T>& cs, const T* x, const T* reach, const T* bo
   int64_t run_lo[27], run_hi[27];
   T run_reach[27];
   bool run_in[27];
-  T org[3] = {T(0), T(0), T(0)}, side_c[3] = {T(0), T(0), T(0)}, tol[3] = {T(0), T(0), T(0)};
-  bool faces[3] = {false, false, false};  // axes whose cell faces can bound a distance
-  for (int k = 0; k < dim; ++k) {
-    org[k] = static_cast<T>(origin[k]);
-    side_c[k] = static_cast<T>(size[k]);
-    tol[k] = T(1e-4) * side_c[k];
-    faces[k] = cells[k] >= 3 && side_c[k] > T(0);
-  }
+  const auto& [org, side_c, tol, faces] = CellFaces<T>(dim, cells, origin, size);
   T half[3] = {T(0), T(0), T(0)};  // L/2 on the periodic axes, 0 on the others
   T side[3] = {T(0), T(0), T(0)};  // the box, copied (see `out` below)
   bool per[3] = {false, false, false};
@@ -1164,8 +1172,7 @@ void list_cells(const CellSorted<T>& cs, const T* x, const T* reach, const T* bo
     members.clear();
     for (int64_t i = cs.start[f]; i < cs.start[f + 1]; ++i) members.push_back(cs.id[i]);
     if (members.empty()) continue;
-    int64_t coord[3] = {f % cells[0], (f / cells[0]) % (gdim > 1 ? cells[1] : 1),
-                        gdim > 2 ? f / (cells[0] * cells[1]) : 0};
+    const auto coord = cell_coord(f, cells, gdim);
     int64_t m = 0;
     for (int s = 0; s < ns; ++s) {
       int64_t flat = 0;
@@ -1180,13 +1187,8 @@ void list_cells(const CellSorted<T>& cs, const T* x, const T* reach, const T* bo
       run_lo[s] = m;
       const int64_t lo = cs.start[flat], count = cs.start[flat + 1] - lo;
       for (int k = 0; k < dim; ++k) {
-        T* const to = bx[k].data() + m;
-        T* const oo = bo[k].data() + m;
-        const T* const from = cs.x[k].get() + lo;
-        for (int64_t i = 0; i < count; ++i) {
-          to[i] = from[i];
-          oo[i] = off[k];
-        }
+        std::memcpy(bx[k].data() + m, cs.x[k].get() + lo, sizeof(T) * count);
+        if (per[k]) std::fill(bo[k].data() + m, bo[k].data() + m + count, off[k]);
       }
       std::memcpy(br.data() + m, cs.reach.get() + lo, sizeof(T) * count);
       std::memcpy(bi.data() + m, cs.id.get() + lo, sizeof(int32_t) * count);
