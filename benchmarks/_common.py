@@ -89,41 +89,65 @@ def compiled_chunk(particles, params, physics, steps: int, search=None, nbrs=Non
     return compiled, state, nbrs, t_end, dt_min, time.perf_counter() - t0
 
 
+class ChunkRunner:
+    """Consecutive timed runs of a :func:`compiled_chunk`, one per :meth:`run`, from
+    ``state``: each run starts where the last one ended (``state``, ``nbrs``). A run that
+    overflows the neighbour list is re-run, untimed for the new compilation, on a list
+    re-allocated as the driver does (when ``steps``, the chunk's, ``physics`` and ``search``
+    are given; at most 3 times); any other status is an error. ``grown``: the
+    re-allocations so far; ``builds``: each timed run's list builds."""
+
+    def __init__(self, compiled, state, nbrs, params, t_end, dt_min, steps: int = 0,
+                 physics=None, search=None, dispatch=None):
+        self.compiled, self.state, self.nbrs = compiled, state, nbrs
+        self.params, self.t_end, self.dt_min = params, t_end, dt_min
+        self.steps, self.physics, self.search, self.dispatch = steps, physics, search, dispatch
+        self.grown, self.builds = 0, []
+
+    def run(self) -> float:
+        """One timed run: its wall seconds."""
+        import time
+
+        import jax
+
+        from jaxsph.integrate import NEIGHBOR_OVERFLOW, compile_chunk
+        from jaxsph.neighbors import allocate
+
+        while True:
+            t0 = time.perf_counter()
+            out = self.compiled(self.state, self.nbrs, self.params, self.t_end, self.dt_min)
+            jax.block_until_ready(out[0])
+            wall = time.perf_counter() - t0
+            status, detail = int(out[2]), int(out[5])
+            if (status == NEIGHBOR_OVERFLOW and self.search is not None
+                    and self.grown < 3):
+                p = out[0].particles  # the last good state of the chunk
+                self.search, self.nbrs = allocate(
+                    self.physics, p.position, p.smoothing_length, self.search.settings,
+                    previous=self.search, grow=detail)
+                self.state = out[0]
+                self.compiled = compile_chunk(self.physics, self.search, self.steps,
+                                              self.state, self.nbrs, self.params,
+                                              self.t_end, self.dt_min, with_observe=False,
+                                              dispatch=self.dispatch)
+                self.grown += 1
+                continue
+            if status != 0:
+                raise RuntimeError(f"benchmark run raised status {status}")
+            self.builds.append(int(out[1].builds) - int(self.nbrs.builds))
+            self.state, self.nbrs = out[0], out[1]
+            return wall
+
+
 def time_chunks(compiled, state, nbrs, params, t_end, dt_min, repeats: int,
                 steps: int = 0, physics=None, search=None, builds: list | None = None,
                 dispatch=None):
-    """Run a :func:`compiled_chunk` ``repeats`` times from ``state``: ``(wall seconds of each
-    run, final state, final list, re-allocations)``. A run that overflows the neighbour
-    list is re-run, untimed for the new compilation, on a list re-allocated as the driver
-    does (when ``steps``, the chunk's, ``physics`` and ``search`` are given); any other
-    status is an error. ``builds``, if given, gets each timed run's list builds."""
-    import time
-
-    import jax
-
-    from jaxsph.integrate import NEIGHBOR_OVERFLOW, compile_chunk
-    from jaxsph.neighbors import allocate
-
-    times, s, nb, grown = [], state, nbrs, 0
-    while len(times) < repeats:
-        t0 = time.perf_counter()
-        out = compiled(s, nb, params, t_end, dt_min)
-        jax.block_until_ready(out[0])
-        wall = time.perf_counter() - t0
-        status, detail = int(out[2]), int(out[5])
-        if status == NEIGHBOR_OVERFLOW and search is not None and grown < 3:
-            p = out[0].particles  # the last good state of the chunk
-            search, nb = allocate(physics, p.position, p.smoothing_length, search.settings,
-                                  previous=search, grow=detail)
-            s = out[0]
-            compiled = compile_chunk(physics, search, steps, s, nb, params, t_end, dt_min,
-                                     with_observe=False, dispatch=dispatch)
-            grown += 1
-            continue
-        if status != 0:
-            raise RuntimeError(f"benchmark run raised status {status}")
-        times.append(wall)
-        if builds is not None:
-            builds.append(int(out[1].builds) - int(nb.builds))
-        s, nb = out[0], out[1]
-    return times, s, nb, grown
+    """Run a :func:`compiled_chunk` ``repeats`` times from ``state`` (:class:`ChunkRunner`):
+    ``(wall seconds of each run, final state, final list, re-allocations)``. ``builds``, if
+    given, gets each timed run's list builds."""
+    runner = ChunkRunner(compiled, state, nbrs, params, t_end, dt_min, steps, physics, search,
+                         dispatch)
+    times = [runner.run() for _ in range(repeats)]
+    if builds is not None:
+        builds.extend(runner.builds)
+    return times, runner.state, runner.nbrs, runner.grown

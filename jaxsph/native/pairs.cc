@@ -216,15 +216,17 @@ struct Lists {
 #endif
   }
 
-  // Calls fn(slots, count) for each segment of row a's slots: its K, then its further ones.
+  // Calls fn(slots, count, width) for each segment of row a's slots: its K, then its
+  // further ones (K2); count slots up to the last listed one, of width readable (the slots
+  // past count are padding, n).
   template <typename F>
   inline void segments(int64_t a, F&& fn) const {
     const int32_t* row = idx + a * K;
-    fn(row, used(row, K, n));
+    fn(row, used(row, K, n), K);
     int32_t xr = xrow[a];
     if (xr >= 0) {
       const int32_t* more = extra + int64_t(xr) * K2;
-      fn(more, used(more, K2, n));
+      fn(more, used(more, K2, n), K2);
     }
   }
 };
@@ -409,7 +411,11 @@ inline T lane_sum(typename Lanes<T>::type v) {
 }
 
 // (sum m f(q), sum m (d f(q) + q f'(q))) over cnt pairs (a multiple of kPad), q = r / h,
-// one vector at a time (GCC's vector extensions).
+// one vector at a time (GCC's vector extensions). For M4 each of f and d f + q f' is one
+// polynomial on either side of q = 1, in Horner's form (equal to shape's to round-off):
+// 14 multiplies a vector where shape's took 20, and the loop is bound by them (a second
+// set of sums, to break the chain, gained nothing). 32^3 box, positions off the lattice:
+// the h solve 1.06x faster in f32, 1.11x in f64 (medians of 15, alternating in one process).
 template <int KID, int D, typename T>
 inline void own_sums(const T* __restrict r, const T* __restrict m, int64_t cnt, T ih, T& sw_out,
                      T& sdh_out) {
@@ -420,9 +426,23 @@ inline void own_sums(const T* __restrict r, const T* __restrict m, int64_t cnt, 
     std::memcpy(&rv, r + s, sizeof(V));
     std::memcpy(&mv, m + s, sizeof(V));
     const V q = rv * ih;
-    const FD<V> k = shape<KID, D, T, V>(q);
-    sw += mv * k.f;
-    sdh += mv * (T(D) * k.f + q * k.df);
+    if constexpr (KID == kM4) {
+      // f and D f + q f' each as one polynomial (Horner) on either side of q = 1
+      const V q2 = q * q;
+      const V t = clip0<T>(T(2) - q);
+      const V qt = T(0.25) * (t * t);
+      const V fi = q2 * (T(0.75) * q - T(1.5)) + T(1);
+      const V gi = q2 * (T(0.75 * D + 2.25) * q - T(1.5 * D + 3)) + T(D);
+      const V fo = qt * t;
+      const V go = qt * (T(D) * t - T(3) * q);
+      const auto inner = q < T(1);
+      sw += mv * (inner ? fi : fo);
+      sdh += mv * (inner ? gi : go);
+    } else {
+      const FD<V> k = shape<KID, D, T, V>(q);
+      sw += mv * k.f;
+      sdh += mv * (T(D) * k.f + q * k.df);
+    }
   }
   sw_out = lane_sum<T>(sw);
   sdh_out = lane_sum<T>(sdh);
@@ -561,25 +581,28 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
     int64_t at = 0;
     const int32_t n32 = static_cast<int32_t>(L.n);
     const V zero = {};
-    L.segments(a, [&](const int32_t* slots, int64_t cnt) {
+    L.segments(a, [&](const int32_t* slots, int64_t cnt, int64_t width) {
       T* __restrict ro = rs.data() + at;
       T* __restrict mo = ms.data() + at;
-      at += cnt;
-      // a padded slot reads particle a itself, with no mass: it adds exactly nothing
+      // A padded slot reads the blank record n (no mass) at r = 0: it adds exactly nothing.
+      // The last vector runs on into the padding where the row has room, as whole vectors.
       int64_t s = 0;
-      for (; s + W <= cnt; s += W) {  // W pairs at a time, from the records xm
+      for (; s < cnt && s + W <= width; s += W) {  // W pairs at a time, from the records xm
         const T* rbs[W];
         alignas(32) int32_t at[W];
         const unsigned valid = clamp_slots<W>(slots + s, n32, at);
-        for (int l = 0; l < W; ++l) rbs[l] = xm + int64_t(at[l] < n32 ? at[l] : a) * 4;
+        for (int l = 0; l < W; ++l) rbs[l] = xm + int64_t(at[l]) * 4;
         V f[4];
         gather4<T>(rbs, 0, f);
-        const V mv = lanes_of<T>(valid) ? f[3] : zero;
+        const V mv = f[3];
         V r2 = {};
         for (int k = 0; k < D; ++k) {
           const V v = wrap_lanes(geo, k, xa[k] - f[k]);
           r2 += v * v;
         }
+        // A padded slot at r = 0, one select a vector: where it read particle a itself (a
+        // compare and move a lane), the h solve took 1.10x as long in f32, 1.04x in f64.
+        r2 = lanes_of<T>(valid) ? r2 : zero;
         std::memcpy(ro + s, &r2, sizeof(V));
         std::memcpy(mo + s, &mv, sizeof(V));
       }
@@ -594,6 +617,7 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
         ro[s] = r2;
         mo[s] = valid ? m[b] : T(0);
       }
+      at += s;
     });
     // Padded to whole lanes with pairs of no mass at r = 0 (which add exactly nothing).
     for (; at % kPad; ++at) rs[at] = ms[at] = T(0);
@@ -683,9 +707,11 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
     const int64_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad + W;
     if (static_cast<int64_t>(nb.size()) < most) nb.resize(most);
     int64_t cnt = 0;
-    L.segments(a, [&](const int32_t* slots, int64_t width) {
+    L.segments(a, [&](const int32_t* slots, int64_t count, int64_t width) {
+      // W slots at a time, their records' first groups; the last vector runs on into the
+      // padding where the row has room (the padded lanes are not kept)
       int64_t s = 0;
-      for (; s + W <= width; s += W) {  // W slots at a time, their records' first groups
+      for (; s < count && s + W <= width; s += W) {
         const T* rbs[W];
         alignas(32) int32_t at[W];  // a padded slot (n) reads the blank record n
         const unsigned valid = clamp_slots<W>(slots + s, n32, at);
@@ -703,7 +729,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
         const unsigned in = ~lane_bits(r2 > reach * reach * grow) & valid;
         cnt += keep_lanes<W>(slots + s, in, nb.data() + cnt);
       }
-      for (; s < width; ++s) {
+      for (; s < count; ++s) {
         const int64_t b = slots[s];
         if (b >= L.n) continue;
         const T* rb = rec + b * R::SIZE;
@@ -889,8 +915,10 @@ ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m,
   return dispatch(kernel, dim, [&](auto ktag, auto dtag) {
     constexpr int KID = decltype(ktag)::value, D = decltype(dtag)::value;
     auto geo = make_geometry<T, D>(box.typed_data(), periodic);
-    Records<T> store(static_cast<size_t>(n) * 4);
+    // one record a particle, and a blank one (index n, no mass) that padded slots read
+    Records<T> store(static_cast<size_t>(n + 1) * 4);
     T* xm = store.data;
+    std::fill(xm + n * 4, xm + (n + 1) * 4, T(0));
     parallel_rows(&pool, n, [&](int64_t lo, int64_t hi) {
       for (int64_t a = lo; a < hi; ++a) {
         for (int k = 0; k < 4; ++k) xm[a * 4 + k] = k < D ? x.typed_data()[a * D + k] : T(0);
