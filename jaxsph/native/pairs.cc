@@ -585,7 +585,9 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
       T* __restrict ro = rs.data() + at;
       T* __restrict mo = ms.data() + at;
       // A padded slot reads the blank record n (no mass) at r = 0: it adds exactly nothing.
-      // The last vector runs on into the padding where the row has room, as whole vectors.
+      // The last vector runs on into the padding where the row has room, where its slots
+      // went one by one (up to 7 a row in f32): the h solve 1.05x faster in f32, 1.03x in
+      // f64 at 32^3 (the sums' order changes only in rows with further slots).
       int64_t s = 0;
       for (; s < cnt && s + W <= width; s += W) {  // W pairs at a time, from the records xm
         const T* rbs[W];
