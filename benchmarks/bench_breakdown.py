@@ -2,7 +2,12 @@
 
 On the periodic box of ``bench_box3d.py`` (M4, h = 1.2 dx, default physics: grad-h with
 adaptive h) at each ``--n`` and precision, medians of ``--repeats`` calls of each piece,
-compiled on its own (``jax.jit``):
+compiled on its own (``jax.jit``). All the cases of one ``--n`` (pair kernels x precision)
+are compiled first, then timed in rounds: a round calls every piece of every case once,
+the cases in an order turned by one a round, so that a change in the shared machine's speed
+falls on every case alike. ``f32 / f64`` (production and calcforce) is the median over the
+rounds of a float32 case's speed over the float64 case of the same pair kernels within a
+round. The pieces:
 
 - ``density``: the pair geometry and the h solve with its density sums (three Newton
   passes), on a fixed list;
@@ -32,11 +37,11 @@ row chunks' ``lax.map`` by their number.) Prints a table and writes
 from __future__ import annotations
 
 import argparse
+import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-from _common import compiled_chunk, machine, median, table, time_chunks, timed, write_json
+from _common import ChunkRunner, compiled_chunk, machine, median, table, write_json
 
 import jaxsph
 from jaxsph import native
@@ -57,8 +62,21 @@ def _setup(n: int, precision: str, noise: float, steps: int, pair_kernels: str):
     return p, params, physics, search, nbrs, compiled, state, nb0, t_end, dt_min
 
 
-def at_rest(n: int, precision: str, repeats: int, steps: int, pair_kernels: str) -> dict:
-    """The pieces on a lattice at rest (a fixed list: no rebuild anywhere)."""
+def _once(fn):
+    """A zero-argument timer of ``fn()``: the wall seconds of one call, waited for."""
+
+    def run() -> float:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        return time.perf_counter() - t0
+
+    jax.block_until_ready(fn())  # compiles and warms it
+    return run
+
+
+def at_rest(n: int, precision: str, steps: int, pair_kernels: str) -> tuple[dict, dict]:
+    """The pieces on a lattice at rest (a fixed list: no rebuild anywhere): the row's fixed
+    fields, and a timer of each piece (its seconds per call; the chunk's per step)."""
     p, params, physics, search, nbrs, compiled, state, nb0, t_end, dt_min = _setup(
         n, precision, 0.0, steps, pair_kernels)
     x, v, e, m, h = p.position, p.velocity, p.internal_energy, p.mass, p.smoothing_length
@@ -79,33 +97,51 @@ def at_rest(n: int, precision: str, repeats: int, steps: int, pair_kernels: str)
     step_j = jax.jit(make_step(physics, search))
     build_j = jax.jit(lambda x, h, nb: search.build(x, h, nb).idx)
     info = list_stats(search, nbrs, h)
-    return {
-        "particles": p.n, "neighbours": info["real_mean"], "slots": info["slots"],
-        "density_s": timed(lambda: dens_j(x, m, h, nbrs), repeats=repeats),
-        "calcforce_s": timed(lambda: force_j(x, v, e, m, h, nbrs, params), repeats=repeats),
-        "step_s": timed(lambda: step_j(state, nb0, params, t_end)[0], repeats=repeats),
-        "build_s": timed(lambda: build_j(x, h, nbrs), repeats=repeats),
-        "chunk_step_s": timed(lambda: compiled(state, nb0, params, t_end, dt_min)[0],
-                              repeats=repeats) / steps}
+    chunk = _once(lambda: compiled(state, nb0, params, t_end, dt_min)[0])
+    pieces = {
+        "density_s": _once(lambda: dens_j(x, m, h, nbrs)),
+        "calcforce_s": _once(lambda: force_j(x, v, e, m, h, nbrs, params)),
+        "step_s": _once(lambda: step_j(state, nb0, params, t_end)[0]),
+        "build_s": _once(lambda: build_j(x, h, nbrs)),
+        "chunk_step_s": lambda: chunk() / steps}
+    return {"particles": p.n, "neighbours": info["real_mean"], "slots": info["slots"]}, pieces
 
 
-def production(n: int, precision: str, repeats: int, steps: int, pair_kernels: str) -> dict:
-    """The chunk per step on the box with 5 % velocity noise, consecutive chunks of one run
-    (list builds included), and the builds per step."""
+def production(n: int, precision: str, steps: int, pair_kernels: str) -> ChunkRunner:
+    """The runner of the chunk on the box with 5 % velocity noise: consecutive chunks of one
+    run (list builds included; :class:`ChunkRunner`)."""
     _, params, physics, search, _, compiled, s, nb, t_end, dt_min = _setup(
         n, precision, 0.05, steps, pair_kernels)
-    builds: list = []
-    times, _, _, grown = time_chunks(compiled, s, nb, params, t_end, dt_min, repeats, steps,
-                                     physics, search, builds)
-    return {"production_s": median(times) / steps,
-            "builds_per_step": float(np.sum(builds)) / (steps * repeats),
-            "reallocations": grown}
+    return ChunkRunner(compiled, s, nb, params, t_end, dt_min, steps, physics, search)
 
 
-def measure(n: int, precision: str, repeats: int, steps: int, pair_kernels: str) -> dict:
-    row = {"n_side": n, "pair_kernels": pair_kernels, "precision": precision,
-           **at_rest(n, precision, repeats, steps, pair_kernels),
-           **production(n, precision, repeats, steps, pair_kernels)}
+def setup(n: int, precision: str, steps: int, pair_kernels: str) -> dict:
+    """One case compiled: its row's fixed fields, its pieces' timers and its runs."""
+    fixed, pieces = at_rest(n, precision, steps, pair_kernels)
+    runner = production(n, precision, steps, pair_kernels)
+    pieces["production_s"] = lambda: runner.run() / steps
+    return {"row": {"n_side": n, "pair_kernels": pair_kernels, "precision": precision,
+                    **fixed},
+            "pieces": pieces, "runs": {k: [] for k in pieces}, "runner": runner,
+            "steps": steps}
+
+
+def timed_rounds(cases: list[dict], repeats: int) -> None:
+    """``repeats`` rounds, each calling every piece of every case once, the cases' order
+    turned by one a round."""
+    for r in range(repeats):
+        k = r % len(cases)
+        for case in cases[k:] + cases[:k]:
+            for name, fn in case["pieces"].items():
+                case["runs"][name].append(fn())
+
+
+def finish(case: dict) -> dict:
+    """The row of a timed case: the medians of its pieces and what follows from them."""
+    row, runner = case["row"], case["runner"]
+    row.update({k: median(v) for k, v in case["runs"].items()})
+    row["builds_per_step"] = float(sum(runner.builds)) / (case["steps"] * len(runner.builds))
+    row["reallocations"] = runner.grown
     pairs = row["particles"] * row["neighbours"]
     row["forces_s"] = row["calcforce_s"] - row["density_s"]
     row["scan_overhead_s"] = row["chunk_step_s"] - row["step_s"]
@@ -114,6 +150,22 @@ def measure(n: int, precision: str, repeats: int, steps: int, pair_kernels: str)
     row["production_pairs_per_s"] = pairs / row["production_s"]
     row["build_us_per_particle"] = 1e6 * row["build_s"] / row["particles"]
     return row
+
+
+def f32_over_f64(cases: list[dict]) -> None:
+    """Each float32 row's ``f32_over_f64`` and ``calcforce_f32_over_f64``: the median over
+    the rounds of the float64 case's time over its own, within a round."""
+    for c in cases:
+        if c["row"]["precision"] != "f32":
+            continue
+        f64 = next((d for d in cases if d["row"]["precision"] == "f64"
+                    and d["row"]["pair_kernels"] == c["row"]["pair_kernels"]), None)
+        if f64 is None:
+            continue
+        for key, out in (("production_s", "f32_over_f64"),
+                         ("calcforce_s", "calcforce_f32_over_f64")):
+            c["row"][out] = median([a / b for a, b in zip(f64["runs"][key], c["runs"][key],
+                                                          strict=True)])
 
 
 def main() -> None:
@@ -127,11 +179,16 @@ def main() -> None:
     args = ap.parse_args()
     rows = []
     for n in args.n:
+        cases = []
         for pk in args.pair_kernels:
             for precision in args.precision:
-                rows.append(measure(n, precision, args.repeats, args.steps, pk))
-                print(f"done: {n}^3 {pk} {precision}", flush=True)
-            write_json("breakdown", {"machine": machine(), "args": vars(args), "rows": rows})
+                cases.append(setup(n, precision, args.steps, pk))
+                print(f"compiled: {n}^3 {pk} {precision}", flush=True)
+        timed_rounds(cases, args.repeats)
+        rows.extend(finish(c) for c in cases)
+        f32_over_f64(cases)
+        print(f"done: {n}^3", flush=True)
+        write_json("breakdown", {"machine": machine(), "args": vars(args), "rows": rows})
     cols = [("n_side", "n", "d"), ("pair_kernels", "pairs", ""), ("precision", "prec", ""),
             ("slots", "slots", ".0f"),
             ("density_s", "density s", ".4f"), ("forces_s", "forces s", ".4f"),
@@ -141,7 +198,9 @@ def main() -> None:
             ("production_s", "production s/step", ".4f"),
             ("builds_share", "builds share", ".2f"),
             ("calcforce_pairs_per_s", "calcforce pairs/s", ".3e"),
-            ("production_pairs_per_s", "production pairs/s", ".3e")]
+            ("production_pairs_per_s", "production pairs/s", ".3e"),
+            ("calcforce_f32_over_f64", "calcforce f32/f64", ".2f"),
+            ("f32_over_f64", "production f32/f64", ".2f")]
     print(table(rows, cols))
     path = write_json("breakdown", {"machine": machine(), "args": vars(args), "rows": rows})
     print(f"\nwrote {path}")

@@ -226,6 +226,28 @@ def test_unsupported_choices_are_refused_early():
         jaxsph.make_scene("sod", formulation="averaged", pair_kernels="native")
 
 
+@pytest.mark.parametrize("precision,top", [("f64", 22_369_620), ("f32", 44_739_241)])
+def test_more_particles_than_the_record_offsets_reach_are_refused(precision, top):
+    # (2^31 - 1) // (12 fields * the float's bytes) - 1: the last record's byte offset < 2^31
+    physics = jaxsph.Physics(dim=3, box=(1.0, 1.0, 1.0), pair_kernels="native",
+                             precision=precision)
+    dt = physics.dtype
+    assert native.max_particles(dt) == top
+
+    def call(n):
+        s = jax.ShapeDtypeStruct
+        vec, one, lst = s((n, 3), dt), s((n,), dt), s((n, 8), jnp.int32)
+        row, extra, box = s((n,), jnp.int32), s((1, 1), jnp.int32), s((3,), dt)
+        jax.eval_shape(lambda *a: native.density(*a, physics), vec, one, one, lst, row,
+                       extra, box)
+        jax.eval_shape(lambda *a: native.forces(*a, physics), vec, vec, one, one, one, one,
+                       one, lst, row, extra, box, s((), dt), s((), dt))
+
+    call(top)  # the largest: traced without complaint
+    with pytest.raises(ValueError, match=f"at most {top} particles"):
+        call(top + 1)
+
+
 def test_a_missing_or_failing_compiler_is_reported(monkeypatch, tmp_path):
     monkeypatch.setenv("JAXSPH_CACHE", str(tmp_path))
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))

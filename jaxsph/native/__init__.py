@@ -182,14 +182,32 @@ def _common(physics) -> dict:
                 periodic=np.int64(_periodic_mask(physics)))
 
 
+def max_particles(dtype) -> int:
+    """The most particles the native passes take in ``dtype``: each particle's record is
+    found by a 32-bit byte offset (12 fields; about 22 million in float64)."""
+    import numpy as np
+
+    return (2**31 - 1) // (12 * np.dtype(dtype).itemsize) - 1
+
+
+def _check_size(n: int, dtype) -> None:
+    import numpy as np
+
+    top = max_particles(dtype)
+    if n > top:
+        raise ValueError(f"the native pair passes take at most {top} particles in "
+                         f"{np.dtype(dtype).name}, got {n}: use Physics.pair_kernels='xla'")
+
+
 def density(position, mass, h0, idx, xrow, extra, box, physics):
     """The h solve: ``(h, rho, drho_dh, relative residual)``, ``[n]`` each (see
     :func:`jaxsph.physics.density.solve_smoothing_length`)."""
     import jax
     import numpy as np
 
-    load()
     n = mass.shape[0]
+    _check_size(n, mass.dtype)
+    load()
     out = jax.ShapeDtypeStruct((n,), mass.dtype)
     call = jax.ffi.ffi_call(f"jaxsph_density_{_suffix(mass.dtype)}", (out,) * 4,
                             vmap_method="sequential")
@@ -205,9 +223,10 @@ def forces(position, velocity, mass, h, rho, pa, c, idx, xrow, extra, box, alpha
     import jax
     import numpy as np
 
-    load()
     n, dim = position.shape
     dt = mass.dtype
+    _check_size(n, dt)
+    load()
     shapes = (jax.ShapeDtypeStruct((n, dim), dt), jax.ShapeDtypeStruct((n,), dt),
               jax.ShapeDtypeStruct((n,), dt))
     call = jax.ffi.ffi_call(f"jaxsph_forces_{_suffix(dt)}", shapes, vmap_method="sequential")

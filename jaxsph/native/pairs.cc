@@ -35,6 +35,7 @@
 #include <memory>
 #include <mutex>
 #include <new>
+#include <string>
 #include <type_traits>
 #include <utility>
 
@@ -465,10 +466,34 @@ alignas(16) const std::array<std::array<uint8_t, 16>, 16> kCompress = [] {
   return t;
 }();
 
-// Stores the indices ids[l] of the lanes l set in `bits` at out in lane order (one
-// shuffle per 4 lanes; out has room for W past them) and returns how many.
+// The lane orders that move the lanes set in an 8-bit mask to the front, in lane order
+// (one per mask, 8 KB: the 8-lane keep_lanes's permutations).
+alignas(32) const std::array<std::array<int32_t, 8>, 256> kCompress8 = [] {
+  std::array<std::array<int32_t, 8>, 256> t{};
+  for (int bits = 0; bits < 256; ++bits) {
+    int o = 0;
+    for (int l = 0; l < 8; ++l)
+      if ((bits >> l) & 1) t[bits][o++] = l;
+    for (; o < 8; ++o) t[bits][o] = 0;
+  }
+  return t;
+}();
+
+// Stores the values ids[l] of the lanes l set in `bits` at out in lane order (out has
+// room for W past them) and returns how many. Eight lanes go with one permutation (AVX2),
+// four with one byte shuffle: the 8 lanes of f32 in one, where they went as two sets of 4,
+// made the 32^3 force pass 1.10x faster in f32 (the results bit for bit the same).
 template <int W>
 inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t* out) {
+#if defined(__AVX2__)
+  if constexpr (W == 8) {
+    const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(ids));
+    const __m256i ctl =
+        _mm256_load_si256(reinterpret_cast<const __m256i*>(kCompress8[bits & 255u].data()));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(out), _mm256_permutevar8x32_epi32(v, ctl));
+    return __builtin_popcount(bits & 255u);
+  }
+#endif
   int64_t cnt = 0;
   for (int q = 0; q < W; q += 4, bits >>= 4) {
 #if defined(__AVX2__)
@@ -488,27 +513,42 @@ inline int64_t keep_lanes(const int32_t* ids, unsigned bits, int32_t* out) {
   return cnt;
 }
 
-// min(ids[l], n) into at[l] for the W slots ids[0..W-1], and the lanes below n as bits
-// (one compare for them all with AVX2, where lane by lane it took four instructions each).
-template <int W>
-inline unsigned clamp_slots(const int32_t* ids, int32_t n, int32_t* at) {
+// For the W slots ids[0..W-1]: the byte offsets of their records, min(ids[l], n) * BYTES,
+// in off[l], and the lanes below n as bits. With AVX2 one compare and a shift or two for
+// them all (where lane by lane the compare took four instructions each). A record's offset
+// made once in a vector, where each lane's address was made from its index (three
+// instructions a lane, with 8 lanes in f32): the 32^3 force pass 1.03x faster again in
+// f32 (with keep_lanes's 8 lanes, 1.135x), the h solve 1.025x; f64 the same (1.00). The
+// offsets stay below 2^31 (max_rows).
+template <int W, int BYTES>
+inline unsigned clamp_offsets(const int32_t* ids, int32_t n, int32_t* off) {
+  constexpr int P2 = (BYTES & (BYTES - 1)) == 0 ? BYTES : BYTES / 3;
+  static_assert((P2 & (P2 - 1)) == 0 && (P2 == BYTES || 3 * P2 == BYTES),
+                "BYTES: a power of two, or three times one");
+  constexpr int SH = __builtin_ctz(P2);
 #if defined(__AVX2__)
   if constexpr (W == 8) {
     const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(ids));
     const __m256i top = _mm256_set1_epi32(n);
-    _mm256_store_si256(reinterpret_cast<__m256i*>(at), _mm256_min_epi32(v, top));
+    const __m256i c = _mm256_min_epi32(v, top);
+    __m256i o = _mm256_slli_epi32(c, SH);
+    if constexpr (P2 != BYTES) o = _mm256_add_epi32(o, _mm256_slli_epi32(c, SH + 1));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(off), o);
     return static_cast<unsigned>(
         _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(top, v))));
   } else if constexpr (W == 4) {
     const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(ids));
     const __m128i top = _mm_set1_epi32(n);
-    _mm_store_si128(reinterpret_cast<__m128i*>(at), _mm_min_epi32(v, top));
+    const __m128i c = _mm_min_epi32(v, top);
+    __m128i o = _mm_slli_epi32(c, SH);
+    if constexpr (P2 != BYTES) o = _mm_add_epi32(o, _mm_slli_epi32(c, SH + 1));
+    _mm_store_si128(reinterpret_cast<__m128i*>(off), o);
     return static_cast<unsigned>(_mm_movemask_ps(_mm_castsi128_ps(_mm_cmpgt_epi32(top, v))));
   }
 #endif
   unsigned bits = 0;
   for (int l = 0; l < W; ++l) {
-    at[l] = std::min(ids[l], n);
+    off[l] = std::min(ids[l], n) * BYTES;
     bits |= unsigned(ids[l] < n) << l;
   }
   return bits;
@@ -570,6 +610,7 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
   constexpr int W = Lanes<T>::count;
   std::vector<T> rs, ms;
   const T f0 = shape<KID, D, T>(T(0)).f;
+  const char* const xm_base = reinterpret_cast<const char*>(xm);
   for (int64_t a = lo; a < hi; ++a) {
     L.prefetch(a + 2);
     const size_t most = L.K + (L.xrow[a] >= 0 ? L.K2 : 0) + kPad;
@@ -592,8 +633,8 @@ void density_rows(const Lists& L, const Geometry<T, D>& geo, const T* x, const T
       for (; s < cnt && s + W <= width; s += W) {  // W pairs at a time, from the records xm
         const T* rbs[W];
         alignas(32) int32_t at[W];
-        const unsigned valid = clamp_slots<W>(slots + s, n32, at);
-        for (int l = 0; l < W; ++l) rbs[l] = xm + int64_t(at[l]) * 4;
+        const unsigned valid = clamp_offsets<W, 4 * sizeof(T)>(slots + s, n32, at);
+        for (int l = 0; l < W; ++l) rbs[l] = reinterpret_cast<const T*>(xm_base + at[l]);
         V f[4];
         gather4<T>(rbs, 0, f);
         const V mv = f[3];
@@ -669,6 +710,15 @@ struct Rec {
   static constexpr int SIZE = 12, GROUPS = 3;
 };
 
+// The most particles the passes take: each record's byte offset (clamp_offsets), the
+// blank record n's included, stays below 2^31 (22 million particles in f64; as
+// jaxsph.native.max_particles).
+template <typename T>
+constexpr int64_t max_rows() {
+  static_assert(Rec<1>::SIZE == 12 && Rec<3>::SIZE == 12, "records of 12 fields");
+  return std::numeric_limits<int32_t>::max() / (12 * int64_t(sizeof(T))) - 1;
+}
+
 // sigma / h^(D+2) from 1/h, in the order of ipow (bit for bit the same in a vector).
 template <int D, typename T, typename S>
 inline T kernel_factor(T ih, S sigma) {
@@ -678,9 +728,10 @@ inline T kernel_factor(T ih, S sigma) {
 }
 
 // The grad-h force pass of jaxsph.physics.forces for rows [lo, hi). Per row, phase 1 finds
-// the listed neighbours inside either support and stores only their indices; phase 2
+// the listed neighbours inside either support and stores only their records' byte offsets
+// (clamp_offsets; they keep the indices' order, which lower_lanes compares); phase 2
 // evaluates their terms. Both go a vector of pairs at a time, reading the neighbours'
-// records four fields at a time (gather4); phase 1 keeps its indices with a shuffle
+// records four fields at a time (gather4); phase 1 keeps its offsets with a shuffle
 // (keep_lanes), and a row's slots are asked for two rows ahead (Lists::prefetch). At
 // 64^3, against reading the records lane by lane with a branch per kept slot and no
 // prefetch: 181 -> 123 ms a pass in f64, 111 -> 84 in f32 (medians of 7, the two in one
@@ -700,8 +751,11 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
   const T visc = viscosity ? T(1) : T(0);
   const int32_t n32 = static_cast<int32_t>(L.n);
   const Geometry<T, D> geo = geometry;  // a copy: the stores to nb cannot change it
-  std::vector<int32_t> nb;
+  constexpr int kRecBytes = R::SIZE * sizeof(T);
+  const char* const base = reinterpret_cast<const char*>(rec);
+  std::vector<int32_t> nb;  // the kept neighbours' records, as byte offsets from rec
   for (int64_t a = lo; a < hi; ++a) {
+    const int32_t a_off = static_cast<int32_t>(a * kRecBytes);
     const T* ra = rec + a * R::SIZE;
     const T ha = ra[R::H], iha = ra[R::IH], pa_a = ra[R::PA], c_a = ra[R::C],
             rho_a = ra[R::RHO], g_a = kernel_factor<D>(iha, sigma);
@@ -716,8 +770,8 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
       for (; s < count && s + W <= width; s += W) {
         const T* rbs[W];
         alignas(32) int32_t at[W];  // a padded slot (n) reads the blank record n
-        const unsigned valid = clamp_slots<W>(slots + s, n32, at);
-        for (int l = 0; l < W; ++l) rbs[l] = rec + int64_t(at[l]) * R::SIZE;
+        const unsigned valid = clamp_offsets<W, kRecBytes>(slots + s, n32, at);
+        for (int l = 0; l < W; ++l) rbs[l] = reinterpret_cast<const T*>(base + at[l]);
         V f0[4];
         gather4<T>(rbs, 0, f0);
         V r2 = {};
@@ -729,7 +783,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
         const V reach = support * (hb > ha ? hb : ha + V{});
         // outside both supports: all zero (a NaN distance is kept)
         const unsigned in = ~lane_bits(r2 > reach * reach * grow) & valid;
-        cnt += keep_lanes<W>(slots + s, in, nb.data() + cnt);
+        cnt += keep_lanes<W>(at, in, nb.data() + cnt);
       }
       for (; s < count; ++s) {
         const int64_t b = slots[s];
@@ -744,12 +798,12 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
         }
         const T hb = rb[R::H];
         const T reach = support * (ha > hb ? ha : hb);
-        nb[cnt] = static_cast<int32_t>(b);
+        nb[cnt] = static_cast<int32_t>(b * kRecBytes);
         cnt += !(r2 > reach * reach * grow);  // outside both supports: all zero (NaN kept)
       }
     });
     const int64_t real = cnt;
-    for (; cnt % kPad; ++cnt) nb[cnt] = static_cast<int32_t>(a);  // massless: exactly nothing
+    for (; cnt % kPad; ++cnt) nb[cnt] = a_off;  // massless: exactly nothing
     T va[3] = {T(0), T(0), T(0)}, xa[3] = {T(0), T(0), T(0)};
     for (int k = 0; k < D; ++k) {
       va[k] = ra[R::V + k];
@@ -759,7 +813,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
     V ax = zero, ay = zero, az = zero, de = zero, mu_top = zero;
     for (int64_t p = 0; p < cnt; p += W) {
       const T* rbs[W];
-      for (int l = 0; l < W; ++l) rbs[l] = rec + int64_t(nb[p + l]) * R::SIZE;
+      for (int l = 0; l < W; ++l) rbs[l] = reinterpret_cast<const T*>(base + nb[p + l]);
       V F[4 * R::GROUPS];
       for (int g = 0; g < R::GROUPS; ++g) gather4<T>(rbs, 4 * g, F + 4 * g);
       V d[3] = {zero, zero, zero}, vb[3] = {zero, zero, zero};
@@ -785,7 +839,7 @@ void force_rows(const Lists& L, const Geometry<T, D>& geometry, const T* rec, T 
         // (the lower index's position less the higher's, wrapped, then turned for a), so
         // that d(a, b) = -d(b, a) exactly. (Lane by lane, with 8 lanes in f32, it took a
         // tenth of the pass at 32^3.)
-        const auto lower = lower_lanes<T>(nb.data() + p, static_cast<int32_t>(a));
+        const auto lower = lower_lanes<T>(nb.data() + p, a_off);
         for (int k = 0; k < D; ++k) {
           V v = lower ? xa[k] - F[R::X + k] : F[R::X + k] - xa[k];
           if (geo.periodic[k]) {
@@ -911,6 +965,9 @@ ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m,
   auto dims = idx.dimensions();
   if (dims.size() != 2) return ffi::Error::InvalidArgument("idx must be [n, K]");
   const int64_t n = dims[0], K = dims[1];
+  if (n > max_rows<T>())
+    return ffi::Error::InvalidArgument("the native passes take at most " +
+                                       std::to_string(max_rows<T>()) + " particles");
   Lists L = make_lists(idx.typed_data(), n, K, xrow.typed_data(), extra.typed_data(),
                        extra.dimensions()[1]);
   (void)support;
@@ -950,6 +1007,9 @@ ffi::Error Forces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
   auto dims = idx.dimensions();
   if (dims.size() != 2) return ffi::Error::InvalidArgument("idx must be [n, K]");
   const int64_t n = dims[0], K = dims[1];
+  if (n > max_rows<T>())
+    return ffi::Error::InvalidArgument("the native passes take at most " +
+                                       std::to_string(max_rows<T>()) + " particles");
   Lists L = make_lists(idx.typed_data(), n, K, xrow.typed_data(), extra.typed_data(),
                        extra.dimensions()[1]);
   const T a_v = alpha.typed_data()[0], b_v = beta.typed_data()[0];
