@@ -81,7 +81,8 @@ def test_calcforce_matches_the_xla_passes(case):
     _compare(_forces(p, params, nbrs, xla), _forces(p, params, nbrs, nat), 1e-12)
 
 
-def test_calcforce_matches_in_float32():
+@pytest.mark.parametrize("jitter", [0.0, 0.2], ids=["lattice", "off the lattice"])
+def test_calcforce_matches_in_float32(jitter):
     p, params, nbrs, xla, nat = _state(dim=3, n=8)
     xla = (xla[0].replace(precision="f32"), dataclasses.replace(xla[1], physics=xla[0].replace(
         precision="f32")))
@@ -89,8 +90,15 @@ def test_calcforce_matches_in_float32():
         precision="f32")))
     p = p.astype(jnp.float32)
     params = params.astype(jnp.float32)
+    if jitter:  # every pattern of kept lanes in the force pass's vectors of 8 pairs
+        box = np.asarray(xla[0].box)
+        rng = np.random.default_rng(5)
+        x = np.asarray(p.position) + jitter * (box / 8) * rng.uniform(-1, 1, p.position.shape)
+        p = eqx.tree_at(lambda q: q.position, p, jnp.asarray(np.mod(x, box), jnp.float32))
+        nbrs = xla[1].build(p.position, p.smoothing_length, nbrs)
     a, b = _forces(p, params, nbrs, xla), _forces(p, params, nbrs, nat)
     assert b.accel.dtype == jnp.float32
+    assert float(jnp.max(jnp.abs(a.accel))) > 0.1  # forces to compare
     _compare(a, b, 2e-5)
 
 
