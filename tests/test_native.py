@@ -90,7 +90,7 @@ def test_calcforce_matches_in_float32(jitter):
         precision="f32")))
     p = p.astype(jnp.float32)
     params = params.astype(jnp.float32)
-    if jitter:  # every pattern of kept lanes in the force pass's vectors of 8 pairs
+    if jitter:  # off the lattice: irregular sets of kept lanes in the vectors of 8 pairs
         box = np.asarray(xla[0].box)
         rng = np.random.default_rng(5)
         x = np.asarray(p.position) + jitter * (box / 8) * rng.uniform(-1, 1, p.position.shape)
