@@ -17,7 +17,8 @@ All the cases of one ``--n`` are compiled first, then timed in rounds: each roun
 case once, in an order turned by one case a round, so that a change in the machine's speed
 (it is shared) falls on every case alike. ``f32 / f64`` is a float32 row's speed over the
 float64 row of the same case: the median over the rounds of the two runs' ratio within a
-round. Usage::
+round. On a GPU (or any device but the CPU) the ``native`` cases are left out, with a line
+saying so: they are CPU code. Usage::
 
     python benchmarks/bench_box3d.py [--n 32 64] [--steps 10] [--repeats 5]
         [--chunks 0 1024] [--pair-kernels xla native] [--loop]
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 
+import jax
 from _common import ChunkRunner, compiled_chunk, machine, median, table, write_json
 
 import jaxsph
@@ -91,6 +93,12 @@ def main() -> None:
                     help="also each case as one compiled loop of steps (lax.scan), against "
                          "the driver's form (steps dispatched from the host at this size)")
     args = ap.parse_args()
+    backend = jax.default_backend()
+    if backend != "cpu" and "native" in args.pair_kernels:
+        # the native passes are CPU code (an FFI target for the host only)
+        print(f"native: not run, the passes are CPU code and the device is {backend}",
+              flush=True)
+        args.pair_kernels = [pk for pk in args.pair_kernels if pk != "native"]
     rows = []
     cases = [("gradh, adaptive h", {})]
     if args.fixed_h:
