@@ -719,6 +719,14 @@ constexpr int64_t max_rows() {
   return std::numeric_limits<int32_t>::max() / (12 * int64_t(sizeof(T))) - 1;
 }
 
+// An error naming the limit where n particles are more than max_rows, else success.
+template <typename T>
+ffi::Error check_rows(int64_t n) {
+  if (n <= max_rows<T>()) return ffi::Error::Success();
+  return ffi::Error::InvalidArgument("the native passes take at most " +
+                                     std::to_string(max_rows<T>()) + " particles");
+}
+
 // sigma / h^(D+2) from 1/h, in the order of ipow (bit for bit the same in a vector).
 template <int D, typename T, typename S>
 inline T kernel_factor(T ih, S sigma) {
@@ -965,9 +973,7 @@ ffi::Error Density(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> m,
   auto dims = idx.dimensions();
   if (dims.size() != 2) return ffi::Error::InvalidArgument("idx must be [n, K]");
   const int64_t n = dims[0], K = dims[1];
-  if (n > max_rows<T>())
-    return ffi::Error::InvalidArgument("the native passes take at most " +
-                                       std::to_string(max_rows<T>()) + " particles");
+  if (ffi::Error err = check_rows<T>(n); err.failure()) return err;
   Lists L = make_lists(idx.typed_data(), n, K, xrow.typed_data(), extra.typed_data(),
                        extra.dimensions()[1]);
   (void)support;
@@ -1007,9 +1013,7 @@ ffi::Error Forces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
   auto dims = idx.dimensions();
   if (dims.size() != 2) return ffi::Error::InvalidArgument("idx must be [n, K]");
   const int64_t n = dims[0], K = dims[1];
-  if (n > max_rows<T>())
-    return ffi::Error::InvalidArgument("the native passes take at most " +
-                                       std::to_string(max_rows<T>()) + " particles");
+  if (ffi::Error err = check_rows<T>(n); err.failure()) return err;
   Lists L = make_lists(idx.typed_data(), n, K, xrow.typed_data(), extra.typed_data(),
                        extra.dimensions()[1]);
   const T a_v = alpha.typed_data()[0], b_v = beta.typed_data()[0];
